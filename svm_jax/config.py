@@ -14,6 +14,10 @@ import dataclasses
 from typing import Any
 
 
+PROPRIO_DIM = 10
+"""Proprioception: end-effector position (3), rotation as two matrix columns (6), gripper width (1)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """The MJX tabletop world.
