@@ -74,14 +74,46 @@ class EnvConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TextConfig:
-    """Tokenizer and frozen text encoders (owned by ``svm_jax.text``)."""
+    """Tokenizer and frozen text encoders (owned by ``svm_jax.text``).
 
+    Shapes: token ids and mask [N, max_len]; encoder tokens [N, max_len, d_model];
+    pooled embedding [N, projection_dim] (clip) or [N, d_model] (t5, masked mean).
+    The sizes below build a random / framework-trained encoder; a checkpoint
+    directory, when given, brings its own sizes in its config.json.
+    """
+
+    encoder: str = "t5"
+    """Instruction encoder T: t5 | clip (CLIPScore always uses a clip encoder)."""
+    tokenizer_dir: str = ""
+    """Local Hugging Face tokenizer directory; empty = train one on the task corpus."""
+    t5_dir: str = ""
+    """Local HF T5 checkpoint directory (config.json + model.safetensors); empty = none."""
+    clip_dir: str = ""
+    """Local HF CLIP text checkpoint directory; empty = none."""
     vocab_size: int = 512
     max_len: int = 48
+    """Token slots per text (padded / truncated)."""
     d_model: int = 64
     num_layers: int = 2
+    num_decoder_layers: int = 2
+    """T5 decoder blocks (the trajectory summarizer's text decoder)."""
     num_heads: int = 4
+    d_kv: int = 16
+    """Per-head width of T5 attention (T5 does not tie it to d_model / num_heads)."""
     d_ff: int = 128
+    relative_buckets: int = 32
+    """T5 relative-position buckets (relative_attention_num_buckets)."""
+    relative_max_distance: int = 128
+    """T5 relative_attention_max_distance."""
+    feed_forward: str = "relu"
+    """T5 feed_forward_proj: relu (dense-relu-dense) | gated-gelu (T5 v1.1)."""
+    layer_norm_eps: float = 1e-6
+    projection_dim: int = 64
+    """CLIP text projection width (the CLIPScore embedding)."""
+    clip_act: str = "quick_gelu"
+    """CLIP MLP activation (hidden_act)."""
+    dtype: str = "float32"
+    """Compute dtype of the encoders; parameters stay float32."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,7 +139,16 @@ PRESETS: dict[str, Config] = {
     "paper": Config(
         name="paper",
         env=EnvConfig(image_size=224, max_objects=8),
-        text=TextConfig(vocab_size=32128, d_model=768, num_layers=12, num_heads=12, d_ff=3072),
+        text=TextConfig(
+            vocab_size=32128,
+            d_model=768,
+            num_layers=12,
+            num_decoder_layers=12,
+            num_heads=12,
+            d_kv=64,
+            d_ff=3072,
+            projection_dim=512,
+        ),
         model=ModelConfig(d_model=768),
     ),
 }
