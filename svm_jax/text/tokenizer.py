@@ -2,7 +2,7 @@
 
 Both paths end in the same place: a directory in Hugging Face format that
 ``load_tokenizer`` opens with ``transformers.AutoTokenizer``. The offline default
-is ``train_tokenizer(corpus, vocab_size, out_dir)``: a lower-casing WordPiece
+is ``train_tokenizer(corpus, vocab_size, out_dir)``: a lower-casing BPE
 trained on the task language the caller hands in, saved with ``save_pretrained``.
 
 Special tokens of a trained tokenizer follow T5's ids: ``<pad>`` 0, ``</s>`` 1,
@@ -24,15 +24,23 @@ SPECIAL_TOKENS = (PAD, EOS, UNK, BOS)
 """Trained tokenizers' special tokens, in id order (pad 0, eos 1, unk 2, bos 3)."""
 
 
-def _wordpiece(corpus: Sequence[str], vocab_size: int) -> tokenizers.Tokenizer:
-    """A lower-casing WordPiece trained on ``corpus``; appends ``</s>`` to every text."""
-    tok = tokenizers.Tokenizer(models.WordPiece(unk_token=UNK))
+def _bpe(corpus: Sequence[str], vocab_size: int) -> tokenizers.Tokenizer:
+    """A lower-casing BPE trained on ``corpus``; appends ``</s>`` to every text.
+
+    BPE over SentencePiece-style pieces (``▁`` marks a word start, as in T5's
+    vocabulary), punctuation split off. Chosen for determinism: the
+    ``tokenizers`` WordPiece trainer, and BPE with an end-of-word suffix, break
+    ties in hash order, so two runs on one corpus would give different ids.
+    """
+    tok = tokenizers.Tokenizer(models.BPE(unk_token=UNK))
     tok.normalizer = normalizers.Sequence(
         [normalizers.NFD(), normalizers.Lowercase(), normalizers.StripAccents()]
     )
-    tok.pre_tokenizer = pre_tokenizers.BertPreTokenizer()
-    tok.decoder = decoders.WordPiece()
-    trainer = trainers.WordPieceTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS))
+    tok.pre_tokenizer = pre_tokenizers.Sequence(
+        [pre_tokenizers.Punctuation("isolated"), pre_tokenizers.Metaspace()]
+    )
+    tok.decoder = decoders.Metaspace()
+    trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=list(SPECIAL_TOKENS))
     tok.train_from_iterator(list(corpus), trainer=trainer)
     eos_id = tok.token_to_id(EOS)
     tok.post_processor = processors.TemplateProcessing(
@@ -44,7 +52,9 @@ def _wordpiece(corpus: Sequence[str], vocab_size: int) -> tokenizers.Tokenizer:
 def train_tokenizer(
     corpus: Sequence[str], vocab_size: int, out_dir: str | os.PathLike
 ) -> PreTrainedTokenizerBase:
-    """Train a small lower-casing WordPiece on ``corpus`` and save it in HF format.
+    """Train a small lower-casing BPE on ``corpus`` and save it in HF format.
+
+    Deterministic: the same corpus and vocab_size give the same ids.
 
     Args:
       corpus: texts of the task language (instructions, descriptions, paraphrases).
@@ -59,7 +69,7 @@ def train_tokenizer(
     if vocab_size <= len(SPECIAL_TOKENS):
         raise ValueError(f"vocab_size {vocab_size} leaves no room beside the special tokens")
     fast = PreTrainedTokenizerFast(
-        tokenizer_object=_wordpiece(corpus, vocab_size),
+        tokenizer_object=_bpe(corpus, vocab_size),
         pad_token=PAD,
         eos_token=EOS,
         unk_token=UNK,
