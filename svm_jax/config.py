@@ -29,8 +29,8 @@ class EnvConfig:
 
     image_size: int = 32
     """Square camera resolution in pixels."""
-    max_objects: int = 6
-    """K: object slots in the scene (on-table objects + parked spares)."""
+    max_objects: int = 8
+    """K: object slots (a split's catalogue: on-table objects + parked spares)."""
     min_on_table: int = 3
     """Fewest objects placed on the table (task objects + distractors)."""
     distractors: str = "none"
@@ -64,6 +64,10 @@ class EnvConfig:
     """Keep the Panda's visual meshes in the model (slower ray casting)."""
     camera_fovy: float = 58.0
     """Vertical field of view of the scene camera, degrees."""
+    max_contact_points: int = 64
+    """MJX contact cap (deepest kept); see BUILD_NOTES.md for the cost."""
+    max_geom_pairs: int = 12
+    """MJX broad-phase cap per collision-function group (nearest pairs kept)."""
     obs_mode: str = "full"
     """full (images + primitives) | state (one vector, for brax's PPO)."""
     task_bank_size: int = 512
@@ -118,11 +122,71 @@ class TextConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """The SpatialVLA-Mamba policy (owned by ``svm_jax.models``)."""
+    """The SpatialVLA-Mamba policy (owned by ``svm_jax.models``).
+
+    Defaults are the ``tiny`` preset (fast on CPU). Values the paper does not give,
+    as chosen for the ``paper`` preset: decoder depth 4; Mamba d_state 16, d_conv 4,
+    expand 2, dt_rank ceil(d/16), dt in [1e-3, 0.1]; fusion = 1 block of masked
+    self-attention + cross-attention to text + MLP, 12 heads; geometry MLPs
+    4 -> 256 -> 768; ResNet-18 output stride 16 (stage 4 dilated by 2, so its grid
+    equals ViT-B/16's 14x14) with GroupNorm(32) instead of BatchNorm; alpha_geo
+    initialised to 2; transformer swap-in: same width/depth, 12 heads, MLP 4x,
+    KV cache of 1024 steps; no dropout.
+    """
 
     d_model: int = 64
+    """d: width of every fused token and of the decoder (paper: 768)."""
     decoder: str = "mamba"
-    """mamba | transformer"""
+    """mamba | transformer (a separate compile: it changes the parameter tree)."""
+    decoder_layers: int = 2
+    """Decoder depth, both decoders (paper preset: 4, not given by the paper)."""
+    max_horizon: int = 1024
+    """Transformer KV-cache length S; beyond it attention is a sliding window of S steps."""
+    action_dim: int = 7
+    """Delta end-effector pose (6) + gripper (1)."""
+    # --- RGB: ViT
+    vit_patch: int = 8
+    """Patch size (paper: 16 at 224x224 -> 14x14 = 196 patches)."""
+    vit_width: int = 64
+    vit_depth: int = 2
+    vit_heads: int = 4
+    vit_mlp_ratio: int = 4
+    # --- depth: dilated ResNet-18 (GroupNorm, not BatchNorm: no batch statistics)
+    resnet_width: int = 16
+    """Stage-1 channels (ResNet-18: 64); stages are w, 2w, 4w, 8w."""
+    resnet_blocks: tuple[int, ...] = (2, 2, 2, 2)
+    """Basic blocks per stage (ResNet-18: 2, 2, 2, 2)."""
+    resnet_output_stride: int = 8
+    """Total stride; later stages dilate instead of striding. Its grid must pool onto ViT's."""
+    resnet_groups: int = 8
+    """GroupNorm groups (paper preset: 32)."""
+    # --- geometry, fusion, step input
+    geo_hidden: int = 64
+    """Hidden width of MLP_B and MLP_P."""
+    fusion_layers: int = 1
+    fusion_heads: int = 4
+    fusion_mlp_ratio: int = 4
+    alpha_geo_init: float = 2.0
+    """Initial weighting factor of spatial tokens in the step pooling (learned, > 0)."""
+    # --- Mamba (S6)
+    d_state: int = 16
+    """N: SSM state size per channel."""
+    d_conv: int = 4
+    """Causal depthwise conv width."""
+    expand: int = 2
+    """d_inner = expand * d_model."""
+    dt_rank: int = 0
+    """Rank of the dt projection; 0 = ceil(d_model / 16) (mamba-ssm's 'auto')."""
+    dt_min: float = 1e-3
+    dt_max: float = 0.1
+    # --- transformer swap-in
+    tf_heads: int = 4
+    tf_mlp_ratio: int = 4
+    # --- heads
+    log_std_init: float = -0.5
+    """Initial log-std of the Gaussian action head (state-dependent, zero-init kernel)."""
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,7 +202,7 @@ PRESETS: dict[str, Config] = {
     "tiny": Config(),
     "paper": Config(
         name="paper",
-        env=EnvConfig(image_size=224, max_objects=8),
+        env=EnvConfig(image_size=224),
         text=TextConfig(
             vocab_size=32128,
             d_model=768,
@@ -149,7 +213,20 @@ PRESETS: dict[str, Config] = {
             d_ff=3072,
             projection_dim=512,
         ),
-        model=ModelConfig(d_model=768),
+        model=ModelConfig(
+            d_model=768,
+            decoder_layers=4,
+            vit_patch=16,
+            vit_width=768,
+            vit_depth=12,
+            vit_heads=12,
+            resnet_width=64,
+            resnet_output_stride=16,
+            resnet_groups=32,
+            geo_hidden=256,
+            fusion_heads=12,
+            tf_heads=12,
+        ),
     ),
 }
 
