@@ -1,0 +1,83 @@
+"""Mamba: the associative scan against a float64 NumPy recurrence; recurrent == parallel;
+causality."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from svm_jax.models.mamba import MambaBlock, MambaDecoder, selective_scan
+from svm_jax.models.testing import fast_rngs
+
+D_MODEL, T = 16, 12
+
+
+def reference_scan(u, delta, A, B, C, D):
+    """Sequential float64 recurrence (mamba-ssm selective_scan_ref, channels last)."""
+    u, delta, A, B, C, D = (np.asarray(a, np.float64) for a in (u, delta, A, B, C, D))
+    b, length, d = u.shape
+    h = np.zeros((b, d, A.shape[1]))
+    ys = []
+    for t in range(length):
+        h = (
+            np.exp(delta[:, t, :, None] * A) * h
+            + (delta[:, t] * u[:, t])[..., None] * B[:, t, None]
+        )
+        ys.append(np.einsum("bdn,bn->bd", h, C[:, t]) + D * u[:, t])
+    return np.stack(ys, axis=1)
+
+
+def test_selective_scan_matches_float64_recurrence():
+    ks = jax.random.split(jax.random.key(0), 6)
+    b, length, d, n = 2, 64, 8, 16
+    u = jax.random.normal(ks[0], (b, length, d))
+    delta = jax.nn.softplus(jax.random.normal(ks[1], (b, length, d)) - 1.0)
+    A = -jnp.exp(jax.random.normal(ks[2], (d, n)) * 0.5)
+    B = jax.random.normal(ks[3], (b, length, n))
+    C = jax.random.normal(ks[4], (b, length, n))
+    D = jax.random.normal(ks[5], (d,))
+    y = np.asarray(jax.jit(selective_scan)(u, delta, A, B, C, D), np.float64)
+    ref = reference_scan(u, delta, A, B, C, D)
+    assert y.shape == (b, length, d)
+    assert np.max(np.abs(y - ref)) / np.max(np.abs(ref)) < 1e-5
+
+
+def _run_steps(module, x):
+    """Recurrent mode over x [B, T, d], as one jitted lax.scan."""
+    graphdef, state = nnx.split(module)
+
+    @jax.jit
+    def run(state, x):
+        m = nnx.merge(graphdef, state)
+        init = m.init_carry(x.shape[0]) if hasattr(m, "init_carry") else m.init_state(x.shape[0])
+
+        def body(carry, x_t):
+            return m.step(carry, x_t)
+
+        _, ys = jax.lax.scan(body, init, jnp.swapaxes(x, 0, 1))
+        return jnp.swapaxes(ys, 0, 1)
+
+    return run(state, x)
+
+
+def test_mamba_block_step_matches_parallel():
+    block = MambaBlock(D_MODEL, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
+    x = jax.random.normal(jax.random.key(1), (2, T, D_MODEL))
+    np.testing.assert_allclose(_run_steps(block, x), jax.jit(block)(x), rtol=1e-4, atol=1e-5)
+
+
+def test_mamba_decoder_step_matches_parallel():
+    dec = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
+    x = jax.random.normal(jax.random.key(2), (2, T, D_MODEL))
+    np.testing.assert_allclose(_run_steps(dec, x), jax.jit(dec)(x), rtol=1e-4, atol=1e-5)
+
+
+def test_mamba_decoder_is_causal():
+    dec = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
+    x = jax.random.normal(jax.random.key(3), (2, T, D_MODEL))
+    t = 5
+    x2 = x.at[:, t + 1 :].add(jax.random.normal(jax.random.key(4), (2, T - t - 1, D_MODEL)))
+    f = jax.jit(dec)
+    y, y2 = f(x), f(x2)
+    np.testing.assert_array_equal(y[:, : t + 1], y2[:, : t + 1])
+    assert not np.allclose(y[:, t + 1 :], y2[:, t + 1 :])
