@@ -80,7 +80,7 @@ def expected_shapes(module: nnx.Module) -> dict[str, tuple[int, ...]]:
     """Hugging Face name -> shape (in PyTorch layout) of every parameter of ``module``."""
     out = {}
     for path, var in _params(module):
-        shape = tuple(var.value.shape)
+        shape = tuple(var[...].shape)
         out[hf_name(path)] = shape[::-1] if path[-1] == "kernel" else shape
     return out
 
@@ -88,7 +88,7 @@ def expected_shapes(module: nnx.Module) -> dict[str, tuple[int, ...]]:
 def hf_state_dict(module: nnx.Module) -> dict[str, np.ndarray]:
     """Hugging Face name -> float32 numpy array (PyTorch layout) of every parameter."""
     return {
-        hf_name(p): np.ascontiguousarray(_to_hf(p, np.asarray(v.value, np.float32)))
+        hf_name(p): np.ascontiguousarray(_to_hf(p, np.asarray(v[...], np.float32)))
         for p, v in _params(module)
     }
 
@@ -185,7 +185,7 @@ def load_weights(module: nnx.Module, path: str | os.PathLike) -> nnx.Module:
     for p, var in _params(module):
         name = _resolve(hf_name(p), files)
         value = _read(files[name], name)
-        var.value = jnp.asarray(_to_hf(p, value), dtype=var.value.dtype)
+        var.set_value(jnp.asarray(_to_hf(p, value), dtype=var[...].dtype))
     return module
 
 

@@ -153,7 +153,7 @@ class T5LayerNorm(nnx.Module):
         """x: [..., d] -> [..., d] (variance in float32)."""
         var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
         y = (x.astype(jnp.float32) * jax.lax.rsqrt(var + self.eps)).astype(x.dtype)
-        return self.weight.value.astype(x.dtype) * y
+        return self.weight[...].astype(x.dtype) * y
 
 
 def _linear(d_in: int, d_out: int, std: float, cfg: T5ModelConfig, rngs: nnx.Rngs) -> nnx.Linear:
@@ -189,7 +189,7 @@ class T5Attention(nnx.Module):
         buckets = relative_position_bucket(
             rel, not self.causal, self.num_buckets, self.max_distance
         )
-        values = self.relative_attention_bias.embedding.value[jnp.asarray(buckets)]
+        values = self.relative_attention_bias.embedding[...][jnp.asarray(buckets)]
         return jnp.transpose(values, (2, 0, 1))[None].astype(jnp.float32)
 
     def __call__(
@@ -394,7 +394,7 @@ class T5ForConditionalGeneration(nnx.Module):
         if self.config.scale_decoder_outputs:
             h = h * (self.config.d_model**-0.5)
         if self.config.tie_word_embeddings:
-            logits = jnp.einsum("ntd,vd->ntv", h, self.shared.embedding.value.astype(h.dtype))
+            logits = jnp.einsum("ntd,vd->ntv", h, self.shared.embedding[...].astype(h.dtype))
         else:
             logits = self.lm_head(h)
         return logits.astype(jnp.float32)
