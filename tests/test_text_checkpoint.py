@@ -144,3 +144,24 @@ def test_hf_state_dict_uses_pytorch_layout():
     kernel = model.text_model.encoder.layers[0].mlp.fc1.kernel[...]
     np.testing.assert_array_equal(sd["text_model.encoder.layers.0.mlp.fc1.weight"], kernel.T)
     assert jax.tree.all(jax.tree.map(lambda x: x.dtype == jnp.float32, nnx.state(model)))
+
+
+@pytest.mark.parametrize("kind", ["t5", "clip"])
+def test_bfloat16_compute_keeps_float32_params_and_finite_outputs(kind):
+    model = api.build_encoder(TextConfig(dtype="bfloat16"), kind, rngs=nnx.Rngs(0))
+    ids = jnp.ones((2, 48), jnp.int32)
+    tokens = model.encode(ids, jnp.ones_like(ids))
+    assert tokens.dtype == jnp.bfloat16 and bool(jnp.isfinite(tokens.astype(jnp.float32)).all())
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+
+
+def test_modules_build_from_a_transformers_config_object():
+    transformers = pytest.importorskip("transformers")
+    hf = transformers.T5Config(
+        vocab_size=50, d_model=32, d_kv=8, d_ff=48, num_layers=1, num_heads=4,
+        feed_forward_proj="gated-gelu",
+    )  # fmt: skip
+    cfg = T5ModelConfig.from_hf(hf)
+    assert (cfg.is_gated, cfg.act, cfg.num_decoder_layers) == (True, "gelu_new", 1)
+    model = T5ForConditionalGeneration(cfg, rngs=nnx.Rngs(0))
+    assert "decoder.block.0.layer.2.DenseReluDense.wi_1.weight" in expected_shapes(model)

@@ -91,3 +91,36 @@ def test_pooled_embedding_is_jittable_through_split_and_merge(tmp_path):
     got = pooled(state, jnp.asarray(ids), jnp.asarray(mask))
     want = want.numpy() / np.linalg.norm(want.numpy(), axis=-1, keepdims=True)
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-5)
+
+
+def test_full_clip_model_checkpoint_loads_its_text_tower(tmp_path):
+    text = dict(
+        vocab_size=VOCAB,
+        hidden_size=32,
+        intermediate_size=48,
+        num_hidden_layers=2,
+        num_attention_heads=4,
+        max_position_embeddings=16,
+        pad_token_id=0,
+        bos_token_id=3,
+        eos_token_id=1,
+    )
+    vision = dict(
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        image_size=32,
+        patch_size=16,
+    )
+    cfg = transformers.CLIPConfig(text_config=text, vision_config=vision, projection_dim=8)
+    torch.manual_seed(0)
+    hf = transformers.CLIPModel(cfg).eval()
+    hf.save_pretrained(tmp_path)
+    ids, mask = _inputs(eos=1)
+    with torch.no_grad():
+        want = hf.get_text_features(input_ids=torch.tensor(ids), attention_mask=torch.tensor(mask))
+    want = getattr(want, "pooler_output", want).numpy()
+    ours = load_checkpoint(tmp_path)
+    assert isinstance(ours, CLIPTextModelWithProjection)
+    assert _rel_err(ours.pool(jnp.asarray(ids), jnp.asarray(mask)), want) < 1e-4
