@@ -12,6 +12,10 @@ from svm_jax.models.testing import fast_rngs
 D_MODEL, T = 16, 12
 
 
+def _normal(seed, shape):
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
+
 def reference_scan(u, delta, A, B, C, D):
     """Sequential float64 recurrence (mamba-ssm selective_scan_ref, channels last)."""
     u, delta, A, B, C, D = (np.asarray(a, np.float64) for a in (u, delta, A, B, C, D))
@@ -28,14 +32,13 @@ def reference_scan(u, delta, A, B, C, D):
 
 
 def test_selective_scan_matches_float64_recurrence():
-    ks = jax.random.split(jax.random.key(0), 6)
     b, length, d, n = 2, 64, 8, 16
-    u = jax.random.normal(ks[0], (b, length, d))
-    delta = jax.nn.softplus(jax.random.normal(ks[1], (b, length, d)) - 1.0)
-    A = -jnp.exp(jax.random.normal(ks[2], (d, n)) * 0.5)
-    B = jax.random.normal(ks[3], (b, length, n))
-    C = jax.random.normal(ks[4], (b, length, n))
-    D = jax.random.normal(ks[5], (d,))
+    u = _normal(10, (b, length, d))
+    delta = jnp.log1p(jnp.exp(_normal(11, (b, length, d)) - 1.0))  # softplus: positive
+    A = -jnp.exp(0.5 * _normal(12, (d, n)))
+    B = _normal(13, (b, length, n))
+    C = _normal(14, (b, length, n))
+    D = _normal(15, (d,))
     y = np.asarray(jax.jit(selective_scan)(u, delta, A, B, C, D), np.float64)
     ref = reference_scan(u, delta, A, B, C, D)
     assert y.shape == (b, length, d)
@@ -62,21 +65,21 @@ def _run_steps(module, x):
 
 def test_mamba_block_step_matches_parallel():
     block = MambaBlock(D_MODEL, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
-    x = jax.random.normal(jax.random.key(1), (2, T, D_MODEL))
+    x = _normal(1, (2, T, D_MODEL))
     np.testing.assert_allclose(_run_steps(block, x), jax.jit(block)(x), rtol=1e-4, atol=1e-5)
 
 
 def test_mamba_decoder_step_matches_parallel():
     dec = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
-    x = jax.random.normal(jax.random.key(2), (2, T, D_MODEL))
+    x = _normal(2, (2, T, D_MODEL))
     np.testing.assert_allclose(_run_steps(dec, x), jax.jit(dec)(x), rtol=1e-4, atol=1e-5)
 
 
 def test_mamba_decoder_is_causal():
     dec = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
-    x = jax.random.normal(jax.random.key(3), (2, T, D_MODEL))
+    x = _normal(3, (2, T, D_MODEL))
     t = 5
-    x2 = x.at[:, t + 1 :].add(jax.random.normal(jax.random.key(4), (2, T - t - 1, D_MODEL)))
+    x2 = x.at[:, t + 1 :].add(_normal(4, (2, T - t - 1, D_MODEL)))
     f = jax.jit(dec)
     y, y2 = f(x), f(x2)
     np.testing.assert_array_equal(y[:, : t + 1], y2[:, : t + 1])

@@ -12,6 +12,10 @@ from svm_jax.models.transformer import TransformerDecoder
 D_MODEL, T = 16, 12
 
 
+def _normal(seed, shape):
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
+
 def _run_steps(module, x):
     graphdef, state = nnx.split(module)
 
@@ -31,13 +35,13 @@ def _run_steps(module, x):
 @pytest.mark.parametrize("max_len", [16, 5], ids=["cache_longer_than_T", "sliding_window"])
 def test_kv_cache_step_matches_full_sequence(max_len):
     dec = TransformerDecoder(D_MODEL, 2, 4, 4, max_len, rngs=fast_rngs(0))
-    x = jax.random.normal(jax.random.key(1), (2, T, D_MODEL))
+    x = _normal(1, (2, T, D_MODEL))
     np.testing.assert_allclose(_run_steps(dec, x), jax.jit(dec)(x), rtol=1e-4, atol=1e-5)
 
 
 def test_transformer_is_causal():
     dec = TransformerDecoder(D_MODEL, 2, 4, 4, 32, rngs=fast_rngs(0))
-    x = jax.random.normal(jax.random.key(2), (2, T, D_MODEL))
+    x = _normal(2, (2, T, D_MODEL))
     t = 5
     x2 = x.at[:, t + 1 :].add(1.0)
     f = jax.jit(dec)

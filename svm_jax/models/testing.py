@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from svm_jax.config import PROPRIO_DIM, Config
@@ -33,33 +34,31 @@ def fast_rngs(seed: int = 0) -> nnx.Rngs:
     return nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg"))
 
 
-def random_obs(key: jax.Array, cfg: Config, lead: tuple[int, ...], n_present: int = -1) -> FakeObs:
-    """Random observation with leading dims ``lead`` (e.g. (B,) or (B, T)).
+def random_obs(seed: int, cfg: Config, lead: tuple[int, ...], n_present: int = -1) -> FakeObs:
+    """Random observation with leading dims ``lead`` (e.g. (B,) or (B, T)), from NumPy.
 
     n_present: objects marked present (the first n slots); -1 = all K.
     """
+    rng = np.random.default_rng(seed)
     h, k = cfg.env.image_size, cfg.env.max_objects
-    kr, kd, kb, kp, kq = jax.random.split(key, 5)
-    lo = jax.random.uniform(kb, (*lead, k, 2), maxval=0.7)
-    boxes = jnp.concatenate([lo, lo + 0.3 * jax.random.uniform(kb, (*lead, k, 2))], -1)
+    lo = rng.uniform(0.0, 0.7, (*lead, k, 2))
+    boxes = np.concatenate([lo, lo + rng.uniform(0.0, 0.3, (*lead, k, 2))], -1)
     n = k if n_present < 0 else n_present
-    box_mask = jnp.broadcast_to((jnp.arange(k) < n).astype(jnp.float32), (*lead, k))
+    box_mask = np.broadcast_to((np.arange(k) < n).astype(np.float32), (*lead, k))
+    f = lambda a: jnp.asarray(a, jnp.float32)
     return FakeObs(
-        rgb=jax.random.uniform(kr, (*lead, h, h, 3)),
-        depth=0.5 + 1.5 * jax.random.uniform(kd, (*lead, h, h, 1)),
-        boxes=boxes,
-        box_mask=box_mask,
-        poses=0.3 * jax.random.normal(kp, (*lead, k, k, 4)),
-        proprio=jax.random.normal(kq, (*lead, PROPRIO_DIM)),
+        rgb=f(rng.uniform(size=(*lead, h, h, 3))),
+        depth=f(0.5 + 1.5 * rng.uniform(size=(*lead, h, h, 1))),
+        boxes=f(boxes),
+        box_mask=f(box_mask),
+        poses=f(0.3 * rng.normal(size=(*lead, k, k, 4))),
+        proprio=f(rng.normal(size=(*lead, PROPRIO_DIM))),
     )
 
 
-def random_text(
-    key: jax.Array, cfg: Config, batch: int, length: int = 8
-) -> tuple[jax.Array, jax.Array]:
+def random_text(seed: int, cfg: Config, batch: int, length: int = 8) -> tuple[jax.Array, jax.Array]:
     """Text tokens [B, L, d_text] and a mask [B, L] with the last quarter padded."""
-    tokens = jax.random.normal(key, (batch, length, cfg.text.d_model))
-    mask = jnp.broadcast_to(
-        (jnp.arange(length) < length - length // 4).astype(jnp.float32), (batch, length)
-    )
-    return tokens, mask
+    rng = np.random.default_rng(seed)
+    tokens = jnp.asarray(rng.normal(size=(batch, length, cfg.text.d_model)), jnp.float32)
+    valid = (np.arange(length) < length - length // 4).astype(np.float32)
+    return tokens, jnp.asarray(np.broadcast_to(valid, (batch, length)))

@@ -1,0 +1,212 @@
+"""Cross-modal fusion (eq. 4) and the per-step decoder input x_t.
+
+Tokens X = [V_RGB (N) | V_Depth (N) | E_B (K) | E_P (K*K)], each modality
+projected to d and tagged with a learned type embedding (grid tokens also share a
+learned 2-D position embedding). H = Attn(X, T): pre-LN blocks of masked
+self-attention over X, cross-attention from X to the text tokens T, and an MLP.
+
+The step input x_t pools H with the paper's modality-specific gates:
+
+* instruction-guided text attention: a learned query, shifted by the masked mean
+  of the instruction, attends over the text tokens (so content words such as
+  "push" / "rotate" can dominate the pooled instruction vector);
+* instruction-guided visual pooling: a learned query, shifted by that pooled
+  instruction, attends over H; spatial tokens (depth, boxes, poses) get their
+  softmax weight multiplied by alpha_geo (a learned scalar, > 0, initialised
+  from ``ModelConfig.alpha_geo_init``), i.e. log(alpha_geo) is added to their logits;
+* embeddings of proprioception and of the previous action.
+
+Ablation gates are arrays (``Gates``); a gate of 0 masks its tokens in every
+attention and zeroes them, so the output is exactly independent of that input.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from svm_jax.models.layers import MLP, MultiHeadAttention, zero_masked
+
+
+class Gates(NamedTuple):
+    """Shape-preserving ablation gates, float arrays of shape [] or [B] (1 = on).
+
+    use_depth: 0 removes the depth tokens. use_geometry: 0 removes box and pose
+    tokens. rgb_only: 1 removes both (RGB + text only). Values are thresholded
+    at 0.5; vmap over a stacked Gates to run several variants in one call.
+    """
+
+    use_depth: jax.Array
+    use_geometry: jax.Array
+    rgb_only: jax.Array
+
+    @classmethod
+    def make(
+        cls, use_depth: float = 1.0, use_geometry: float = 1.0, rgb_only: float = 0.0
+    ) -> Gates:
+        """Gates from Python numbers (or arrays)."""
+        f = lambda v: jnp.asarray(v, jnp.float32)
+        return cls(f(use_depth), f(use_geometry), f(rgb_only))
+
+
+def modality_masks(
+    gates: Gates, box_mask: jax.Array, pair_mask: jax.Array, batch: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per-token validity after gating: depth [B], boxes [B, K], pairs [B, K*K] (bool)."""
+    g = lambda v: jnp.broadcast_to(jnp.asarray(v), (batch,))
+    not_rgb_only = g(gates.rgb_only) < 0.5
+    depth_on = (g(gates.use_depth) > 0.5) & not_rgb_only
+    geo_on = (g(gates.use_geometry) > 0.5) & not_rgb_only
+    return depth_on, (box_mask > 0.5) & geo_on[:, None], (pair_mask > 0.5) & geo_on[:, None]
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """x: [B, L, d]; mask: [B, L] -> [B, d] (zeros if nothing is valid)."""
+    m = mask.astype(x.dtype)[..., None]
+    return jnp.sum(x * m, axis=1) / jnp.maximum(jnp.sum(m, axis=1), 1.0)
+
+
+class FusionBlock(nnx.Module):
+    """x + SelfAttn(LN x); x + CrossAttn(LN x, T); x + MLP(LN x), all masked."""
+
+    def __init__(self, d: int, num_heads: int, mlp_ratio: int, *, rngs: nnx.Rngs):
+        self.ln_self = nnx.LayerNorm(d, rngs=rngs)
+        self.self_attn = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
+        self.ln_cross = nnx.LayerNorm(d, rngs=rngs)
+        self.cross_attn = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
+        self.ln_mlp = nnx.LayerNorm(d, rngs=rngs)
+        self.mlp = MLP((d, mlp_ratio * d, d), rngs=rngs)
+
+    def __call__(
+        self, x: jax.Array, x_mask: jax.Array, text: jax.Array, text_mask: jax.Array
+    ) -> jax.Array:
+        """x: [B, M, d]; x_mask: bool [B, M]; text: [B, L, d]; text_mask: bool [B, L]."""
+        h = self.ln_self(x)
+        x = x + self.self_attn(h, h, x_mask[:, None, :])
+        x = x + self.cross_attn(self.ln_cross(x), text, text_mask[:, None, :])
+        x = x + self.mlp(self.ln_mlp(x))
+        return zero_masked(x, x_mask)
+
+
+class StepInput(nnx.Module):
+    """Pools fused tokens H into the decoder input x_t [B, d]."""
+
+    def __init__(
+        self,
+        d: int,
+        num_heads: int,
+        proprio_dim: int,
+        action_dim: int,
+        alpha_geo: float,
+        *,
+        rngs: nnx.Rngs,
+    ):
+        init = nnx.initializers.normal(0.02)
+        self.text_query = nnx.Param(init(rngs.params(), (1, 1, d)))
+        self.text_ctx = nnx.Linear(d, d, rngs=rngs)
+        self.text_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
+        self.vis_query = nnx.Param(init(rngs.params(), (1, 1, d)))
+        self.vis_ctx = nnx.Linear(d, d, rngs=rngs)
+        self.vis_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
+        self.log_alpha_geo = nnx.Param(jnp.asarray(math.log(alpha_geo), jnp.float32))
+        self.proprio = MLP((proprio_dim, d, d), rngs=rngs)
+        self.prev_action = nnx.Linear(action_dim, d, rngs=rngs)
+        self.ln = nnx.LayerNorm(4 * d, rngs=rngs)
+        self.out = nnx.Linear(4 * d, d, rngs=rngs)
+
+    def __call__(
+        self,
+        h: jax.Array,
+        h_mask: jax.Array,
+        spatial: jax.Array,
+        text: jax.Array,
+        text_mask: jax.Array,
+        proprio: jax.Array,
+        prev_action: jax.Array,
+    ) -> jax.Array:
+        """h: [B, M, d]; h_mask: bool [B, M]; spatial: [M] 1 for depth/box/pose tokens;
+        text: [B, L, d]; text_mask: bool [B, L]; proprio: [B, P]; prev_action: [B, 7].
+        Returns x_t: [B, d]."""
+        b = h.shape[0]
+        q_t = self.text_query[...] + self.text_ctx(masked_mean(text, text_mask))[:, None]
+        t_pool = self.text_pool(q_t, text, text_mask[:, None, :])
+        q_v = self.vis_query[...] + self.vis_ctx(t_pool)
+        bias = jnp.broadcast_to(spatial * self.log_alpha_geo[...], (b, spatial.shape[0]))
+        v_pool = self.vis_pool(q_v, h, h_mask[:, None, :], logit_bias=bias)
+        feats = [v_pool[:, 0], t_pool[:, 0], self.proprio(proprio), self.prev_action(prev_action)]
+        return self.out(self.ln(jnp.concatenate(feats, axis=-1)))
+
+
+class Fusion(nnx.Module):
+    """Projects each modality to d, fuses with text (eq. 4), pools to x_t."""
+
+    def __init__(
+        self,
+        *,
+        d: int,
+        d_rgb: int,
+        d_depth: int,
+        d_text: int,
+        grid: int,
+        num_layers: int,
+        num_heads: int,
+        mlp_ratio: int,
+        proprio_dim: int,
+        action_dim: int,
+        alpha_geo: float,
+        rngs: nnx.Rngs,
+    ):
+        init = nnx.initializers.normal(0.02)
+        self.rgb_proj = nnx.Linear(d_rgb, d, rngs=rngs)
+        self.depth_proj = nnx.Linear(d_depth, d, rngs=rngs)
+        self.text_proj = nnx.Linear(d_text, d, rngs=rngs)
+        self.text_ln = nnx.LayerNorm(d, rngs=rngs)
+        self.grid_pos = nnx.Param(init(rngs.params(), (1, grid * grid, d)))
+        self.type_embed = nnx.Param(init(rngs.params(), (4, d)))
+        self.blocks = nnx.List(
+            [FusionBlock(d, num_heads, mlp_ratio, rngs=rngs) for _ in range(num_layers)]
+        )
+        self.ln = nnx.LayerNorm(d, rngs=rngs)
+        self.step_input = StepInput(d, num_heads, proprio_dim, action_dim, alpha_geo, rngs=rngs)
+
+    def tokens(
+        self,
+        v_rgb: jax.Array,
+        v_depth: jax.Array,
+        e_b: jax.Array,
+        e_p: jax.Array,
+        masks: tuple[jax.Array, jax.Array, jax.Array],
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """Concatenated tokens X [B, M, d], mask bool [B, M], spatial flag [M]."""
+        depth_on, box_on, pair_on = masks
+        b, n = v_rgb.shape[:2]
+        te = self.type_embed[...]
+        parts = [
+            self.rgb_proj(v_rgb) + self.grid_pos[...] + te[0],
+            self.depth_proj(v_depth) + self.grid_pos[...] + te[1],
+            e_b + te[2],
+            e_p + te[3],
+        ]
+        mask = jnp.concatenate(
+            [jnp.ones((b, n), bool), jnp.broadcast_to(depth_on[:, None], (b, n)), box_on, pair_on],
+            axis=1,
+        )
+        spatial = jnp.concatenate([jnp.zeros((n,)), jnp.ones((mask.shape[1] - n,))])
+        return zero_masked(jnp.concatenate(parts, axis=1), mask), mask, spatial
+
+    def __call__(
+        self,
+        x: jax.Array,
+        mask: jax.Array,
+        text_tokens: jax.Array,
+        text_mask: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        """H = Attn(X, T). x: [B, M, d]; text_tokens: [B, L, d_text]. Returns H, projected T."""
+        text = zero_masked(self.text_ln(self.text_proj(text_tokens)), text_mask)
+        for block in self.blocks:
+            x = block(x, mask, text, text_mask)
+        return zero_masked(self.ln(x), mask), text

@@ -1,0 +1,234 @@
+"""The SpatialVLA-Mamba policy: spatial encoder -> per-step input -> decoder -> heads.
+
+Functional use (DESIGN.md): build once, ``nnx.split`` at the jit boundary,
+``nnx.merge`` inside a plain ``jax.jit``::
+
+    graphdef, params = nnx.split(build(cfg, nnx.Rngs(0)))
+
+    @jax.jit
+    def act(params, carry, obs, text_tokens, text_mask, gates, prev_action):
+        policy = nnx.merge(graphdef, params)
+        x = policy.encode(obs, text_tokens, text_mask, gates, prev_action)  # [B, d]
+        return policy.step(carry, x)  # carry, PolicyOut([B, 7], [B, 7], [B])
+
+Training runs ``encode_sequence`` (or ``jax.vmap(policy.encode, 1, 1)``) over
+time, then ``forward_sequence`` (parallel scan / full attention).
+
+Observations are any object with attributes rgb [B, H, W, 3], depth [B, H, W, 1],
+boxes [B, K, 4], box_mask [B, K], poses [B, K, K, 4], proprio [B, P] (the env's Obs).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from svm_jax.config import PROPRIO_DIM, Config
+from svm_jax.models.fusion import Fusion, Gates, modality_masks
+from svm_jax.models.geometry import GeometryEncoder
+from svm_jax.models.mamba import MambaDecoder
+from svm_jax.models.resnet import DilatedResNet18
+from svm_jax.models.transformer import TransformerDecoder
+from svm_jax.models.vit import ViT, grid_tokens
+
+COMPONENTS = ("vit", "resnet", "geometry", "fusion", "decoder", "heads")
+"""Top-level submodules of Policy, in data-flow order (used by bench.params)."""
+
+_OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
+
+
+class PolicyOut(NamedTuple):
+    """Gaussian action distribution and value: mean, log_std [..., 7]; value [...]."""
+
+    mean: jax.Array
+    log_std: jax.Array
+    value: jax.Array
+
+
+def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """Diagonal Gaussian log-density summed over the last axis: [..., A] -> [...]."""
+    z = (action - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def entropy(log_std: jax.Array) -> jax.Array:
+    """Diagonal Gaussian entropy: [..., A] -> [...]."""
+    return jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
+
+
+class Heads(nnx.Module):
+    """Decoder output y [..., d] -> PolicyOut (mean, clipped log-std, value)."""
+
+    def __init__(
+        self, d: int, action_dim: int, log_std_init: float, lo: float, hi: float, *, rngs: nnx.Rngs
+    ):
+        self.lo, self.hi = lo, hi
+        self.mean = nnx.Linear(d, action_dim, kernel_init=nnx.initializers.normal(0.01), rngs=rngs)
+        self.log_std = nnx.Linear(
+            d,
+            action_dim,
+            kernel_init=nnx.initializers.zeros,
+            bias_init=nnx.initializers.constant(log_std_init),
+            rngs=rngs,
+        )
+        self.value = nnx.Linear(d, 1, rngs=rngs)
+
+    def __call__(self, y: jax.Array) -> PolicyOut:
+        log_std = jnp.clip(self.log_std(y), self.lo, self.hi)
+        return PolicyOut(self.mean(y), log_std, self.value(y)[..., 0])
+
+
+def make_decoder(cfg: Config, rngs: nnx.Rngs) -> MambaDecoder | TransformerDecoder:
+    """The decoder named by cfg.model.decoder."""
+    m = cfg.model
+    if m.decoder == "mamba":
+        dt_rank = m.dt_rank or math.ceil(m.d_model / 16)
+        return MambaDecoder(
+            m.d_model,
+            m.decoder_layers,
+            m.d_state,
+            m.d_conv,
+            m.expand,
+            dt_rank,
+            m.dt_min,
+            m.dt_max,
+            rngs=rngs,
+        )
+    if m.decoder == "transformer":
+        return TransformerDecoder(
+            m.d_model, m.decoder_layers, m.tf_heads, m.tf_mlp_ratio, m.max_horizon, rngs=rngs
+        )
+    raise ValueError(f"unknown decoder {m.decoder!r}; expected 'mamba' or 'transformer'")
+
+
+class Policy(nnx.Module):
+    """SpatialVLA-Mamba: obs + text -> x_t [B, d] -> decoder -> (mean, log_std, value)."""
+
+    def __init__(self, cfg: Config, *, rngs: nnx.Rngs):
+        m = cfg.model
+        self.action_dim = m.action_dim
+        self.grid = cfg.env.image_size // m.vit_patch
+        self.vit = ViT(
+            cfg.env.image_size,
+            m.vit_patch,
+            m.vit_width,
+            m.vit_depth,
+            m.vit_heads,
+            m.vit_mlp_ratio,
+            rngs=rngs,
+        )
+        self.resnet = DilatedResNet18(
+            m.resnet_width, m.resnet_blocks, m.resnet_output_stride, m.resnet_groups, rngs=rngs
+        )
+        self.geometry = GeometryEncoder(cfg.env.max_objects, m.geo_hidden, m.d_model, rngs=rngs)
+        self.fusion = Fusion(
+            d=m.d_model,
+            d_rgb=m.vit_width,
+            d_depth=self.resnet.out_features,
+            d_text=cfg.text.d_model,
+            grid=self.grid,
+            num_layers=m.fusion_layers,
+            num_heads=m.fusion_heads,
+            mlp_ratio=m.fusion_mlp_ratio,
+            proprio_dim=PROPRIO_DIM,
+            action_dim=m.action_dim,
+            alpha_geo=m.alpha_geo_init,
+            rngs=rngs,
+        )
+        self.decoder = make_decoder(cfg, rngs)
+        self.heads = Heads(
+            m.d_model, m.action_dim, m.log_std_init, m.log_std_min, m.log_std_max, rngs=rngs
+        )
+
+    def fused_tokens(
+        self, obs: Any, text_tokens: jax.Array, text_mask: jax.Array, gates: Gates
+    ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """H [B, M, d] with M = 2N + K + K^2, its mask bool [B, M], spatial flags [M],
+        and the projected text [B, L, d]."""
+        v_rgb = self.vit(obs.rgb)
+        v_depth = grid_tokens(self.resnet(obs.depth), self.grid)
+        e_b, m_b, e_p, m_p = self.geometry(obs.boxes, obs.poses, obs.box_mask)
+        masks = modality_masks(gates, m_b, m_p, v_rgb.shape[0])
+        x, mask, spatial = self.fusion.tokens(v_rgb, v_depth, e_b, e_p, masks)
+        text_mask = text_mask > 0.5
+        h, text = self.fusion(x, mask, text_tokens, text_mask)
+        return h, mask, spatial, text
+
+    def encode(
+        self,
+        obs: Any,
+        text_tokens: jax.Array,
+        text_mask: jax.Array,
+        gates: Gates,
+        prev_action: jax.Array | None = None,
+    ) -> jax.Array:
+        """One control step's decoder input.
+
+        obs: Obs-like (see module doc); text_tokens: [B, L, d_text]; text_mask: [B, L];
+        gates: Gates of [] or [B] arrays; prev_action: [B, 7] (None = zeros).
+        Returns x_t: [B, d].
+        """
+        h, mask, spatial, text = self.fused_tokens(obs, text_tokens, text_mask, gates)
+        if prev_action is None:
+            prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
+        return self.fusion.step_input(
+            h, mask, spatial, text, text_mask > 0.5, obs.proprio, prev_action
+        )
+
+    def encode_sequence(
+        self,
+        obs: Any,
+        text_tokens: jax.Array,
+        text_mask: jax.Array,
+        gates: Gates,
+        prev_action: jax.Array | None = None,
+    ) -> jax.Array:
+        """encode over time in one batch: obs fields [B, T, ...]; prev_action [B, T, 7].
+
+        Text and gates are per episode ([B, L, ...], [] or [B]). Returns x: [B, T, d].
+        """
+        b, t = obs.proprio.shape[:2]
+        flat = lambda a: a.reshape(b * t, *a.shape[2:])
+        rep = lambda a: jnp.repeat(a, t, axis=0)
+        obs_flat = _Obs(**{f: flat(getattr(obs, f)) for f in _OBS_FIELDS})
+        gates_flat = Gates(*(rep(jnp.broadcast_to(g, (b,))) for g in gates))
+        prev = None if prev_action is None else flat(prev_action)
+        x = self.encode(obs_flat, rep(text_tokens), rep(text_mask), gates_flat, prev)
+        return x.reshape(b, t, -1)
+
+    def forward_sequence(self, x: jax.Array) -> PolicyOut:
+        """Parallel decoder (training). x: [B, T, d] -> mean, log_std [B, T, 7]; value [B, T]."""
+        return self.heads(self.decoder(x))
+
+    def init_carry(self, batch: int) -> Any:
+        """Empty decoder state for closed-loop control (Mamba states or KV cache)."""
+        return self.decoder.init_carry(batch)
+
+    def step(self, carry: Any, x: jax.Array) -> tuple[Any, PolicyOut]:
+        """One control step (recurrent Mamba / KV cache). x: [B, d] -> (carry, PolicyOut [B])."""
+        carry, y = self.decoder.step(carry, x)
+        return carry, self.heads(y)
+
+    def reset_carry(self, carry: Any, done: jax.Array) -> Any:
+        """Rows with done [B] = True get a fresh carry (episode boundaries inside a batch)."""
+        fresh = self.init_carry(done.shape[0])
+        pick = lambda f, c: jnp.where(done.reshape(-1, *([1] * (c.ndim - 1))), f, c)
+        return jax.tree.map(pick, fresh, carry)
+
+
+class _Obs(NamedTuple):
+    rgb: jax.Array
+    depth: jax.Array
+    boxes: jax.Array
+    box_mask: jax.Array
+    poses: jax.Array
+    proprio: jax.Array
+
+
+def build(cfg: Config, rngs: nnx.Rngs) -> Policy:
+    """The policy for a full Config (env sizes, text width and ModelConfig)."""
+    return Policy(cfg, rngs=rngs)

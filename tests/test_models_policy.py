@@ -1,0 +1,200 @@
+"""The whole policy (tiny sizes): gates really remove modalities, padded objects are
+ignored, recurrent == parallel for both decoders, finite gradients, one vmap over gates."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from svm_jax.config import get_preset, replace
+from svm_jax.models import Gates, build, entropy, gaussian_log_prob
+from svm_jax.models.testing import FakeObs, fast_rngs, random_obs, random_text
+
+# The tiny preset, slimmed (1 ViT block, 1 basic block per ResNet stage) to keep
+# XLA:CPU compile times of the whole set within budget; every code path is kept.
+_TINY = get_preset("tiny")
+CFG = replace(_TINY, model=replace(_TINY.model, vit_depth=1, resnet_blocks=(1, 1, 1, 1)))
+B, T = 2, 4
+
+
+@functools.cache
+def _split(decoder: str):
+    cfg = replace(CFG, model=replace(CFG.model, decoder=decoder))
+    return nnx.split(build(cfg, fast_rngs(0)))
+
+
+@functools.cache
+def _encode_fn():
+    graphdef, _ = _split("mamba")
+
+    @jax.jit
+    def encode(state, obs, tokens, mask, gates, prev_action):
+        return nnx.merge(graphdef, state).encode(obs, tokens, mask, gates, prev_action)
+
+    return encode
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    obs = random_obs(0, CFG, (B,), n_present=CFG.env.max_objects - 2)
+    tokens, mask = random_text(1, CFG, B)
+    return obs, tokens, mask, _normal(2, (B, 7))
+
+
+def _encode(inputs, gates, **changes):
+    obs, tokens, mask, prev = inputs
+    obs = obs._replace(**changes)
+    return np.asarray(_encode_fn()(_split("mamba")[1], obs, tokens, mask, gates, prev))
+
+
+def _normal(seed, shape):
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+
+
+def _other(obs, seed):
+    """Different random values for every observation field."""
+    return random_obs(seed, CFG, (B,))
+
+
+def test_encode_shape_and_prev_action_matters(inputs):
+    x = _encode(inputs, Gates.make())
+    assert x.shape == (B, CFG.model.d_model) and np.all(np.isfinite(x))
+    obs, tokens, mask, prev = inputs
+    x2 = _encode_fn()(_split("mamba")[1], obs, tokens, mask, Gates.make(), prev + 1.0)
+    assert not np.allclose(x, x2)
+
+
+def test_depth_gate_removes_depth(inputs):
+    depth2 = _other(inputs[0], 11).depth
+    off = Gates.make(use_depth=0.0)
+    np.testing.assert_array_equal(_encode(inputs, off), _encode(inputs, off, depth=depth2))
+    on = Gates.make()
+    assert not np.allclose(_encode(inputs, on), _encode(inputs, on, depth=depth2))
+
+
+def test_geometry_gate_removes_boxes_and_poses(inputs):
+    o2 = _other(inputs[0], 12)
+    off = Gates.make(use_geometry=0.0)
+    changed = dict(boxes=o2.boxes, poses=o2.poses, box_mask=o2.box_mask)
+    np.testing.assert_array_equal(_encode(inputs, off), _encode(inputs, off, **changed))
+    on = Gates.make()
+    assert not np.allclose(_encode(inputs, on), _encode(inputs, on, boxes=o2.boxes))
+    assert not np.allclose(_encode(inputs, on), _encode(inputs, on, poses=o2.poses))
+
+
+def test_rgb_only_removes_depth_and_geometry(inputs):
+    o2 = _other(inputs[0], 13)
+    g = Gates.make(rgb_only=1.0)
+    changed = dict(depth=o2.depth, boxes=o2.boxes, poses=o2.poses, box_mask=o2.box_mask)
+    np.testing.assert_array_equal(_encode(inputs, g), _encode(inputs, g, **changed))
+    assert not np.allclose(_encode(inputs, g), _encode(inputs, g, rgb=o2.rgb))
+
+
+def test_padded_objects_do_not_affect_output(inputs):
+    obs = inputs[0]
+    k = CFG.env.max_objects
+    pad = obs.box_mask[..., None] < 0.5  # the last two slots are padding
+    o2 = _other(obs, 14)
+    boxes = jnp.where(pad, o2.boxes, obs.boxes)
+    pair_pad = (pad[:, :, None] | pad[:, None, :]).reshape(B, k, k, 1)
+    poses = jnp.where(pair_pad, o2.poses, obs.poses)
+    g = Gates.make()
+    np.testing.assert_array_equal(_encode(inputs, g), _encode(inputs, g, boxes=boxes, poses=poses))
+
+
+def test_padded_text_does_not_affect_output(inputs):
+    obs, tokens, mask, prev = inputs
+    tokens2 = jnp.where(mask[..., None] > 0, tokens, 5.0)
+    a = _encode(inputs, Gates.make())
+    b = _encode_fn()(_split("mamba")[1], obs, tokens2, mask, Gates.make(), prev)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_gate_variants_run_under_one_vmap(inputs):
+    obs, tokens, mask, prev = inputs
+    variants = [
+        Gates.make(),
+        Gates.make(use_depth=0.0),
+        Gates.make(use_geometry=0.0),
+        Gates.make(rgb_only=1.0),
+    ]
+    stacked = jax.tree.map(lambda *g: jnp.stack(g), *variants)
+    graphdef, state = _split("mamba")
+
+    @jax.jit
+    def sweep(state, gates):
+        policy = nnx.merge(graphdef, state)
+        enc = lambda g: policy.encode(obs, tokens, mask, g, prev)
+        return jax.vmap(enc)(gates)
+
+    xs = np.asarray(sweep(state, stacked))
+    assert xs.shape == (4, B, CFG.model.d_model)
+    for i, g in enumerate(variants):
+        np.testing.assert_allclose(xs[i], _encode(inputs, g), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(xs[0], xs[1])
+
+
+def _sequence_inputs():
+    obs = random_obs(5, CFG, (B, T), n_present=3)
+    tokens, mask = random_text(6, CFG, B)
+    return obs, tokens, mask, _normal(7, (B, T, 7))
+
+
+@pytest.mark.parametrize("decoder", ["mamba", "transformer"])
+def test_policy_step_matches_forward_sequence(decoder):
+    graphdef, state = _split(decoder)
+    x = _normal(8, (B, T, CFG.model.d_model))
+
+    @jax.jit
+    def both(state, x):
+        policy = nnx.merge(graphdef, state)
+
+        def body(carry, x_t):
+            return policy.step(carry, x_t)
+
+        _, outs = jax.lax.scan(body, policy.init_carry(B), jnp.swapaxes(x, 0, 1))
+        return policy.forward_sequence(x), jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), outs)
+
+    par, rec = both(state, x)
+    for p, r in zip(par, rec, strict=True):
+        assert p.shape == r.shape
+        np.testing.assert_allclose(r, p, rtol=1e-4, atol=1e-5)
+    assert par.mean.shape == (B, T, 7) and par.value.shape == (B, T)
+
+
+def test_gradients_are_finite_and_encode_sequence_matches_encode():
+    obs, tokens, mask, prev = _sequence_inputs()
+    graphdef, state = _split("mamba")
+    actions = _normal(9, (B, T, 7))
+    gates = Gates.make(use_geometry=0.0)
+
+    def loss(state):
+        policy = nnx.merge(graphdef, state)
+        x = policy.encode_sequence(obs, tokens, mask, gates, prev)
+        out = policy.forward_sequence(x)
+        mse = jnp.mean(jnp.sum((out.mean - actions) ** 2, -1))
+        nll = -jnp.mean(gaussian_log_prob(out.mean, out.log_std, actions))
+        return mse + nll + jnp.mean(out.value**2) - 0.01 * jnp.mean(entropy(out.log_std)), x
+
+    grads, x = jax.jit(jax.grad(loss, has_aux=True))(state)
+    leaves = jax.tree.leaves(grads)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
+    assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
+    assert x.shape == (B, T, CFG.model.d_model)
+    step2 = FakeObs(*(a[:, 2] for a in obs))
+    x2 = _encode_fn()(state, step2, tokens, mask, gates, prev[:, 2])
+    np.testing.assert_allclose(x[:, 2], x2, rtol=1e-4, atol=1e-5)
+
+
+def test_gaussian_log_prob_and_entropy_match_closed_form():
+    rng = np.random.default_rng(0)
+    mean, log_std, a = rng.normal(size=(3, 4, 7))
+    std = np.exp(log_std)
+    ref = np.sum(-0.5 * ((a - mean) / std) ** 2 - np.log(std * np.sqrt(2 * np.pi)), -1)
+    np.testing.assert_allclose(gaussian_log_prob(mean, log_std, a), ref, rtol=1e-5)
+    np.testing.assert_allclose(
+        entropy(log_std), np.sum(0.5 * np.log(2 * np.pi * np.e * std**2), -1), rtol=1e-5
+    )
