@@ -105,6 +105,9 @@ class CLIPTextEmbeddings(nnx.Module):
 
     def __call__(self, ids: jax.Array) -> jax.Array:
         """ids: [N, L] (L <= max_position_embeddings) -> [N, L, hidden]."""
+        max_len = self.position_embedding.num_embeddings
+        if ids.shape[1] > max_len:
+            raise ValueError(f"{ids.shape[1]} tokens exceed max_position_embeddings={max_len}")
         return self.token_embedding(ids) + self.position_embedding(jnp.arange(ids.shape[1]))[None]
 
 
