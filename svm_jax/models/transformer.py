@@ -60,13 +60,14 @@ class DecoderBlock(nnx.Module):
         return x + self.mlp(self.ln2(x))
 
     def step(
-        self, k: jax.Array, v: jax.Array, write: jax.Array, valid: jax.Array, x: jax.Array
+        self, k: jax.Array, v: jax.Array, slot: jax.Array, valid: jax.Array, x: jax.Array
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """x: [B, 1, d]; k, v: [B, S, H, Dh]; write: bool [B, S] one-hot slot; valid: [B, S]."""
+        """x: [B, 1, d]; k, v: [B, S, H, Dh]; slot: int [B] to write; valid: bool [B, S]."""
         h = self.ln1(x)
         k_new, v_new = self.attn.project_kv(h)
-        k = jnp.where(write[:, :, None, None], k_new, k)
-        v = jnp.where(write[:, :, None, None], v_new, v)
+        rows = jnp.arange(x.shape[0])
+        k = k.at[rows, slot].set(k_new[:, 0])
+        v = v.at[rows, slot].set(v_new[:, 0])
         x = x + self.attn.attend(h, k, v, valid[:, None, :])
         return k, v, x + self.mlp(self.ln2(x))
 
@@ -102,23 +103,23 @@ class TransformerDecoder(nnx.Module):
     def init_carry(self, batch: int) -> KVCache:
         """Empty cache: k, v [batch, S, H, Dh] per layer, slot_pos = -1, pos = 0."""
         shape = (batch, self.max_len, self.num_heads, self.d_model // self.num_heads)
-        zeros = tuple(jnp.zeros(shape) for _ in self.blocks)
         return KVCache(
-            zeros,
-            zeros,
+            tuple(jnp.zeros(shape) for _ in self.blocks),
+            tuple(jnp.zeros(shape) for _ in self.blocks),
             jnp.full((batch, self.max_len), -1, jnp.int32),
             jnp.zeros((batch,), jnp.int32),
         )
 
     def step(self, carry: KVCache, x: jax.Array) -> tuple[KVCache, jax.Array]:
-        """KV-cached step. x: [B, d] -> (carry, y [B, d]); O(S) per step."""
-        write = jax.nn.one_hot(carry.pos % self.max_len, self.max_len, dtype=jnp.int32) > 0
-        slot_pos = jnp.where(write, carry.pos[:, None], carry.slot_pos)
+        """KV-cached step. x: [B, d] -> (carry, y [B, d]). Writes one slot (in place when the
+        carry is donated); attention reads all S slots, so a step costs O(S)."""
+        slot = carry.pos % self.max_len
+        slot_pos = carry.slot_pos.at[jnp.arange(x.shape[0]), slot].set(carry.pos)
         valid = slot_pos >= 0
         h = (x + sinusoidal(carry.pos, self.d_model))[:, None]
         ks, vs = [], []
         for block, k, v in zip(self.blocks, carry.k, carry.v, strict=True):
-            k, v, h = block.step(k, v, write, valid, h)
+            k, v, h = block.step(k, v, slot, valid, h)
             ks.append(k)
             vs.append(v)
         return KVCache(tuple(ks), tuple(vs), slot_pos, carry.pos + 1), self.ln_f(h[:, 0])
