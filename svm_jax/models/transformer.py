@@ -22,7 +22,7 @@ from svm_jax.models.layers import MLP, MultiHeadAttention
 
 
 class KVCache(NamedTuple):
-    """Per-layer keys/values [B, S, H, Dh]; slot_pos [B, S] (step stored, -1 = empty); pos [B]."""
+    """Per-layer keys/values [B, H, S, Dh]; slot_pos [B, S] (step stored, -1 = empty); pos [B]."""
 
     k: tuple[jax.Array, ...]
     v: tuple[jax.Array, ...]
@@ -62,12 +62,12 @@ class DecoderBlock(nnx.Module):
     def step(
         self, k: jax.Array, v: jax.Array, slot: jax.Array, valid: jax.Array, x: jax.Array
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """x: [B, 1, d]; k, v: [B, S, H, Dh]; slot: int [B] to write; valid: bool [B, S]."""
+        """x: [B, 1, d]; k, v: [B, H, S, Dh]; slot: int [B] to write; valid: bool [B, S]."""
         h = self.ln1(x)
         k_new, v_new = self.attn.project_kv(h)
         rows = jnp.arange(x.shape[0])
-        k = k.at[rows, slot].set(k_new[:, 0])
-        v = v.at[rows, slot].set(v_new[:, 0])
+        k = k.at[rows, :, slot].set(k_new[:, :, 0])
+        v = v.at[rows, :, slot].set(v_new[:, :, 0])
         x = x + self.attn.attend(h, k, v, valid[:, None, :])
         return k, v, x + self.mlp(self.ln2(x))
 
@@ -101,8 +101,8 @@ class TransformerDecoder(nnx.Module):
         return self.ln_f(x)
 
     def init_carry(self, batch: int) -> KVCache:
-        """Empty cache: k, v [batch, S, H, Dh] per layer, slot_pos = -1, pos = 0."""
-        shape = (batch, self.max_len, self.num_heads, self.d_model // self.num_heads)
+        """Empty cache: k, v [batch, H, S, Dh] per layer, slot_pos = -1, pos = 0."""
+        shape = (batch, self.num_heads, self.max_len, self.d_model // self.num_heads)
         return KVCache(
             tuple(jnp.zeros(shape) for _ in self.blocks),
             tuple(jnp.zeros(shape) for _ in self.blocks),
