@@ -4,12 +4,20 @@ causality."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from svm_jax.models.mamba import MambaBlock, MambaDecoder, selective_scan
 from svm_jax.models.testing import fast_rngs
 
 D_MODEL, T = 16, 12
+
+
+@pytest.fixture(autouse=True)
+def _full_precision_matmuls():
+    """Exact-agreement checks need float32 matmuls (GPUs default to TF32)."""
+    with jax.default_matmul_precision("highest"):
+        yield
 
 
 def _normal(seed, shape):

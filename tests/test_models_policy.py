@@ -20,6 +20,13 @@ CFG = replace(_TINY, model=replace(_TINY.model, vit_depth=1, resnet_blocks=(1, 1
 B, T = 2, 4
 
 
+@pytest.fixture(autouse=True)
+def _full_precision_matmuls():
+    """Exact-agreement checks need float32 matmuls (GPUs default to TF32)."""
+    with jax.default_matmul_precision("highest"):
+        yield
+
+
 @functools.cache
 def _split(decoder: str):
     cfg = replace(CFG, model=replace(CFG.model, decoder=decoder))

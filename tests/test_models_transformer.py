@@ -12,6 +12,13 @@ from svm_jax.models.transformer import TransformerDecoder
 D_MODEL, T = 16, 12
 
 
+@pytest.fixture(autouse=True)
+def _full_precision_matmuls():
+    """Exact-agreement checks need float32 matmuls (GPUs default to TF32)."""
+    with jax.default_matmul_precision("highest"):
+        yield
+
+
 def _normal(seed, shape):
     return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
 
@@ -43,7 +50,8 @@ def test_transformer_is_causal():
     dec = TransformerDecoder(D_MODEL, 2, 4, 4, 32, rngs=fast_rngs(0))
     x = _normal(2, (2, T, D_MODEL))
     t = 5
-    x2 = x.at[:, t + 1 :].add(1.0)
+    # a random change (a constant shift would be removed by the pre-LN)
+    x2 = x.at[:, t + 1 :].add(_normal(4, (2, T - t - 1, D_MODEL)))
     f = jax.jit(dec)
     y, y2 = f(x), f(x2)
     np.testing.assert_array_equal(y[:, : t + 1], y2[:, : t + 1])
