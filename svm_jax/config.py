@@ -179,6 +179,8 @@ class ModelConfig:
     """Rank of the dt projection; 0 = ceil(d_model / 16) (mamba-ssm's 'auto')."""
     dt_min: float = 1e-3
     dt_max: float = 0.1
+    scan_chunk: int = 0
+    """Parallel scan in chunks of this many steps (bounds training memory); 0 = one scan."""
     # --- transformer swap-in
     tf_heads: int = 4
     tf_mlp_ratio: int = 4
