@@ -47,9 +47,9 @@ class EnvConfig:
     """MuJoCo timestep in seconds."""
     substeps: int = 10
     """Physics steps per control step (control rate = 1 / (dt * substeps))."""
-    episode_steps: int = 100
+    episode_steps: int = 160
     """Control steps per atomic-task episode."""
-    long_horizon_steps: int = 600
+    long_horizon_steps: int = 1000
     """Control steps per long-horizon episode."""
     chain_min: int = 5
     chain_max: int = 10
@@ -179,8 +179,9 @@ class ModelConfig:
     """Rank of the dt projection; 0 = ceil(d_model / 16) (mamba-ssm's 'auto')."""
     dt_min: float = 1e-3
     dt_max: float = 0.1
-    scan_chunk: int = 0
-    """Parallel scan in chunks of this many steps (bounds training memory); 0 = one scan."""
+    scan_chunk: int = 64
+    """Parallel scan in chunks of this many steps, carried by a lax.scan: same result,
+    memory O(B * chunk * d_inner * N) instead of O(B * T * ...); 0 = one scan."""
     # --- transformer swap-in
     tf_heads: int = 4
     tf_mlp_ratio: int = 4

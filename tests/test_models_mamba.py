@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from svm_jax.models.mamba import MambaBlock, MambaDecoder, selective_scan
+from svm_jax.models.mamba import (
+    MambaBlock,
+    MambaDecoder,
+    selective_scan,
+    selective_scan_chunked,
+)
 from svm_jax.models.testing import fast_rngs
 
 D_MODEL, T = 16, 12
@@ -39,18 +44,38 @@ def reference_scan(u, delta, A, B, C, D):
     return np.stack(ys, axis=1)
 
 
-def test_selective_scan_matches_float64_recurrence():
-    b, length, d, n = 2, 64, 8, 16
+def _scan_inputs(length):
+    b, d, n = 2, 8, 16
     u = _normal(10, (b, length, d))
     delta = jnp.log1p(jnp.exp(_normal(11, (b, length, d)) - 1.0))  # softplus: positive
     A = -jnp.exp(0.5 * _normal(12, (d, n)))
     B = _normal(13, (b, length, n))
     C = _normal(14, (b, length, n))
     D = _normal(15, (d,))
-    y = np.asarray(jax.jit(selective_scan)(u, delta, A, B, C, D), np.float64)
-    ref = reference_scan(u, delta, A, B, C, D)
-    assert y.shape == (b, length, d)
+    return u, delta, A, B, C, D
+
+
+def test_selective_scan_matches_float64_recurrence():
+    args = _scan_inputs(64)
+    y = np.asarray(jax.jit(selective_scan)(*args), np.float64)
+    ref = reference_scan(*args)
+    assert y.shape == (2, 64, 8)
     assert np.max(np.abs(y - ref)) / np.max(np.abs(ref)) < 1e-5
+
+
+def test_chunked_scan_matches_float64_recurrence():
+    args = _scan_inputs(45)  # not a multiple of the chunk: the padding must be inert
+    y = np.asarray(jax.jit(selective_scan_chunked, static_argnums=6)(*args, 8), np.float64)
+    ref = reference_scan(*args)
+    assert y.shape == (2, 45, 8)
+    assert np.max(np.abs(y - ref)) / np.max(np.abs(ref)) < 1e-5
+
+
+def test_chunked_decoder_matches_unchunked():
+    x = _normal(5, (2, T, D_MODEL))
+    whole = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
+    chunked = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, 5, rngs=fast_rngs(0))
+    np.testing.assert_allclose(jax.jit(chunked)(x), jax.jit(whole)(x), rtol=1e-4, atol=1e-5)
 
 
 def _run_steps(module, x):

@@ -1,7 +1,7 @@
 """python -m svm_jax.bench decoder: Mamba recurrent step vs transformer KV-cache step.
 
     python -m svm_jax.bench decoder [--preset tiny|paper] [--horizons 10,100,1000]
-                                    [--batch 1,64] [--warmup 3] [--max-gb 6]
+                                    [--batch 1,64] [--warmup 3] [--max-gb 6] [--scan-chunk C]
 
 For each decoder, batch and horizon h it prints one JSON line per mode:
 
@@ -117,6 +117,7 @@ def main(argv: list[str]) -> None:
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--max-gb", type=float, default=6.0)
     p.add_argument("--no-sequence", action="store_true", help="skip the sequence forward")
+    p.add_argument("--scan-chunk", type=int, default=None, help="override ModelConfig.scan_chunk")
     args = p.parse_args(argv)
     base = get_preset(args.preset)
     d = base.model.d_model
@@ -124,6 +125,8 @@ def main(argv: list[str]) -> None:
     for decoder in args.decoders.split(","):
         for horizon in (int(h) for h in args.horizons.split(",")):
             model_cfg = replace(base.model, decoder=decoder, max_horizon=horizon)
+            if args.scan_chunk is not None:
+                model_cfg = replace(model_cfg, scan_chunk=args.scan_chunk)
             cfg = replace(base, model=model_cfg)
             graphdef, state = nnx.split(make_decoder(cfg, fast_rngs(0)))
             for batch in (int(b) for b in args.batch.split(",")):
@@ -135,6 +138,7 @@ def main(argv: list[str]) -> None:
                     "batch": batch,
                     "d_model": d,
                     "layers": model_cfg.decoder_layers,
+                    "scan_chunk": model_cfg.scan_chunk,
                     "device": dev.device_kind,
                     "platform": dev.platform,
                 }

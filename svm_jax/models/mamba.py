@@ -8,7 +8,8 @@ by SiLU(z); out_proj. Layers are ``x + Mamba(RMSNorm(x))`` with a final RMSNorm.
 Two modes share one set of weights:
 
 * parallel (training): ``__call__(x [B, T, d])`` runs the scan with
-  ``jax.lax.associative_scan`` over time;
+  ``jax.lax.associative_scan`` over time (optionally in chunks of ``scan_chunk``
+  steps, carried by a ``lax.scan``, to bound memory at long horizons);
 * recurrent (control): ``step(carry, x_t [B, d])`` carries, per layer,
   (conv state [B, d_conv - 1, d_inner], ssm state [B, d_inner, N]) and costs O(1)
   per control step.
@@ -44,6 +45,44 @@ def selective_scan(
     bu = (delta * u)[..., None] * B[:, :, None, :]  # [b, L, D, N]
     _, h = jax.lax.associative_scan(combine, (a, bu), axis=1)
     return jnp.einsum("bldn,bln->bld", h, C) + D * u
+
+
+def selective_scan_chunked(
+    u: jax.Array,
+    delta: jax.Array,
+    A: jax.Array,
+    B: jax.Array,
+    C: jax.Array,
+    D: jax.Array,
+    chunk: int,
+) -> jax.Array:
+    """``selective_scan`` in chunks of ``chunk`` steps: an associative scan inside each
+    chunk, a ``lax.scan`` carrying h across chunks. Same result; memory
+    O(batch * chunk * D * N) instead of O(batch * L * D * N). Shapes as selective_scan.
+    """
+    b, length, d = u.shape
+    n_chunks = -(-length // chunk)
+    pad = n_chunks * chunk - length  # delta = 0 on padding: h passes through unchanged
+
+    def chunks(x):
+        x = jnp.pad(x, ((0, 0), (0, pad)) + ((0, 0),) * (x.ndim - 2))
+        return jnp.swapaxes(x.reshape(b, n_chunks, chunk, *x.shape[2:]), 0, 1)
+
+    def combine(x, y):
+        (a_i, b_i), (a_j, b_j) = x, y
+        return a_j * a_i, a_j * b_i + b_j
+
+    def chunk_body(h0, xs):
+        u_c, dl_c, b_c, c_c = xs
+        a = jnp.exp(dl_c[..., None] * A)
+        bu = (dl_c * u_c)[..., None] * b_c[:, :, None, :]
+        a_cum, h = jax.lax.associative_scan(combine, (a, bu), axis=1)
+        h = h + a_cum * h0[:, None]
+        return h[:, -1], jnp.einsum("bldn,bln->bld", h, c_c) + D * u_c
+
+    h0 = jnp.zeros((b, d, A.shape[1]), u.dtype)
+    _, y = jax.lax.scan(chunk_body, h0, tuple(chunks(x) for x in (u, delta, B, C)))
+    return jnp.swapaxes(y, 0, 1).reshape(b, n_chunks * chunk, d)[:, :length]
 
 
 def selective_scan_step(
@@ -90,10 +129,12 @@ class MambaBlock(nnx.Module):
         dt_rank: int,
         dt_min: float,
         dt_max: float,
+        scan_chunk: int = 0,
         *,
         rngs: nnx.Rngs,
     ):
         d_inner = expand * d_model
+        self.scan_chunk = scan_chunk
         self.d_inner, self.d_state, self.d_conv, self.dt_rank = d_inner, d_state, d_conv, dt_rank
         self.in_proj = nnx.Linear(d_model, 2 * d_inner, use_bias=False, rngs=rngs)
         bound = 1.0 / math.sqrt(d_conv)
@@ -135,7 +176,10 @@ class MambaBlock(nnx.Module):
         xc = jax.nn.silu(conv)
         delta, b, c = self._ssm_params(xc)
         A = -jnp.exp(self.A_log[...])
-        y = selective_scan(xc, delta, A, b, c, self.D[...])
+        if 0 < self.scan_chunk < t:
+            y = selective_scan_chunked(xc, delta, A, b, c, self.D[...], self.scan_chunk)
+        else:
+            y = selective_scan(xc, delta, A, b, c, self.D[...])
         return self.out_proj(y * jax.nn.silu(z))
 
     def init_state(self, batch: int) -> MambaState:
@@ -169,6 +213,7 @@ class MambaDecoder(nnx.Module):
         dt_rank: int,
         dt_min: float,
         dt_max: float,
+        scan_chunk: int = 0,
         *,
         rngs: nnx.Rngs,
     ):
@@ -177,7 +222,17 @@ class MambaDecoder(nnx.Module):
         )
         self.blocks = nnx.List(
             [
-                MambaBlock(d_model, d_state, d_conv, expand, dt_rank, dt_min, dt_max, rngs=rngs)
+                MambaBlock(
+                    d_model,
+                    d_state,
+                    d_conv,
+                    expand,
+                    dt_rank,
+                    dt_min,
+                    dt_max,
+                    scan_chunk,
+                    rngs=rngs,
+                )
                 for _ in range(num_layers)
             ]
         )

@@ -96,6 +96,7 @@ def make_decoder(cfg: Config, rngs: nnx.Rngs) -> MambaDecoder | TransformerDecod
             dt_rank,
             m.dt_min,
             m.dt_max,
+            m.scan_chunk,
             rngs=rngs,
         )
     if m.decoder == "transformer":
