@@ -12,7 +12,8 @@ blocks, widths w, 2w, 4w, 8w), except:
   by 2 and 4.
 
 The depth map enters as log(1 + depth) (metres), a scale that keeps near and far
-geometry in range.
+geometry in range; depth is clipped to [0, MAX_DEPTH] (rays that hit nothing may be
+inf) and NaN becomes 0.
 """
 
 from __future__ import annotations
@@ -20,6 +21,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import nnx
+
+MAX_DEPTH = 10.0
+"""Metres; farther (or infinite) depth is clipped to this."""
 
 
 class BasicBlock(nnx.Module):
@@ -96,7 +100,8 @@ class DilatedResNet18(nnx.Module):
 
     def __call__(self, depth: jax.Array) -> jax.Array:
         """depth: [B, H, W, 1] metres -> [B, H/os, W/os, out_features]."""
-        x = jnp.log1p(jnp.maximum(depth, 0.0))
+        depth = jnp.nan_to_num(depth, nan=0.0, posinf=MAX_DEPTH, neginf=0.0)
+        x = jnp.log1p(jnp.clip(depth, 0.0, MAX_DEPTH))
         x = jax.nn.relu(self.stem_gn(self.stem(x)))
         x = nnx.max_pool(x, (3, 3), strides=(2, 2), padding="SAME")
         for layer in self.layers:
