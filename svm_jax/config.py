@@ -13,7 +13,6 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-
 PROPRIO_DIM = 10
 """Proprioception: end-effector position (3), rotation as two matrix columns (6), gripper width (1)."""
 

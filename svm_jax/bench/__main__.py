@@ -7,8 +7,9 @@ that prints one JSON object per line.
 from __future__ import annotations
 
 import importlib
-import os
 import sys
+
+from svm_jax.xla_flags import set_mjx_cpu_flags
 
 BENCHES = ("env", "decoder", "params", "train_step")
 
@@ -18,8 +19,7 @@ def main(argv: list[str] | None = None) -> None:
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in BENCHES:
         print(f"usage: python -m svm_jax.bench {{{','.join(BENCHES)}}} [args]", file=sys.stderr)
         raise SystemExit(0 if argv and argv[0] in ("-h", "--help") else 2)
-    # MJX on XLA:CPU needs this before jax is imported (BUILD_NOTES.md).
-    os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+    set_mjx_cpu_flags()  # before jax is imported
     try:
         mod = importlib.import_module(f"svm_jax.bench.{argv[0]}")
     except ModuleNotFoundError as e:

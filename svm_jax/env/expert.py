@@ -90,7 +90,7 @@ class Expert:
         u = u / (jnp.linalg.norm(u) + 1e-9)
         push_tgt = pr[:2] - u * (hw[obj] + hw[ref] + 0.01)
         push_z = jnp.maximum(hh[obj], MIN_GRIP_Z)
-        behind = po[:2] - u * (hw[obj] + 0.035)
+        behind = po[:2] - u * (hw[obj] + 0.05)
         comp = g[:2] + (tgt - po[:2])  # hand xy that puts the held object over the target
         place_gz = g[2] + (off[2] - po[2]) + 0.004
         rot_obj = self._desired_rot(yaw[obj], self.sym[obj])
@@ -111,13 +111,20 @@ class Expert:
             (ep.target_pos, 1.0, ep.target_rot, t >= 6),
             (xyz(hold, carry_z), 1.0, ep.target_rot, (g[2] > carry_z - 0.03) | (t > 25)),
         ]
-        ahead = po[:2] + u * 0.03 - u * (hw[obj] + 0.012)
+        ahead = po[:2] + u * 0.025 - u * (hw[obj] + 0.012)
+        # pushing goes astray when the hand leaves the line behind the object: stop,
+        # lift and approach again (a new stroke) rather than drag the object sideways
+        rel = g[:2] - po[:2]
+        astray = (jnp.abs(rel[0] * u[1] - rel[1] * u[0]) > 0.015) | (rel @ u > -hw[obj] * 0.5)
+        reached = near(po[:2], push_tgt, 0.015)
+        rot_push = rot_home  # turning the 20 cm wide hand low near objects sweeps them
+        high = push_z + CLEAR_Z
         pu = [
-            (xyz(behind, push_z + CLEAR_Z), -1.0, rot_home, near(g, xyz(behind, push_z + CLEAR_Z), 0.02) | (t > 60)),
-            (xyz(behind, push_z), -1.0, rot_home, near(g, xyz(behind, push_z), 0.01) | (t > 30)),
-            (xyz(ahead, push_z), -1.0, rot_home, near(po[:2], push_tgt, 0.012) | (t > 90)),
-            (xyz(hold, push_z + CLEAR_Z), 1.0, rot_home, (g[2] > push_z + CLEAR_Z - 0.03) | (t > 25)),
-        ]  # fmt: skip
+            (xyz(behind, high), -1.0, rot_push, near(g, xyz(behind, high), 0.015) | (t > 60)),
+            (xyz(behind, push_z), -1.0, rot_push, near(g, xyz(behind, push_z), 0.01) | (t > 30)),
+            (xyz(ahead, push_z), -1.0, rot_push, reached | ((t > 3) & astray) | (t > 90)),
+            (xyz(hold, high), -1.0, rot_push, (g[2] > high - 0.03) | (t > 25)),
+        ]
         pu = pu + [pu[-1]] * (len(pp) - len(pu))
         n_phases = jnp.where(kind == bank_lib.PUSH, 4, len(pp))
         ph = jnp.minimum(es.phase, len(pp) - 1)
@@ -129,14 +136,15 @@ class Expert:
         idle = kind == 0
         wp = jnp.where(idle, xyz(hold, 0.2), wp)
         grip = jnp.where(idle, 1.0, grip)
-        speed = jnp.where((kind == bank_lib.PUSH) & (ph == 2), 0.4, 1.0)
+        speed = jnp.where((kind == bank_lib.PUSH) & (ph == 2), 0.3, 1.0)
         dpos = jnp.clip((wp - ep.target_pos) / tabletop.MAX_DPOS, -speed, speed)
         drot = jnp.clip(tabletop.rot_error(rot, ep.target_rot) / tabletop.MAX_DROT, -1.0, 1.0)
         action = jnp.concatenate([dpos, drot, jnp.asarray(grip)[None]])
         nxt = fin & ~idle
         last = ph >= n_phases - 1
+        restart = (kind == bank_lib.PUSH) & last & ~reached  # another stroke
         es = ExpertState(
-            prim=jnp.where(nxt & last, es.prim + 1, es.prim),
+            prim=jnp.where(nxt & last & ~restart, es.prim + 1, es.prim),
             phase=jnp.where(nxt, jnp.where(last, 0, es.phase + 1), es.phase),
             timer=jnp.where(nxt, 0, es.timer + 1),
         )

@@ -95,6 +95,12 @@ def catalogue(split: str) -> tuple[ObjectType, ...]:
 
 
 def _gym_franka_dir() -> Path:
+    """gymnasium-robotics' ``kitchen_franka`` folder (or ``$SVM_JAX_FRANKA_DIR``)."""
+    if os.environ.get("SVM_JAX_FRANKA_DIR"):
+        d = Path(os.environ["SVM_JAX_FRANKA_DIR"])
+        if not (d / "franka_assets/chain.xml").exists():
+            raise FileNotFoundError(f"SVM_JAX_FRANKA_DIR={d} holds no franka_assets/chain.xml")
+        return d
     found = importlib.util.find_spec("gymnasium_robotics")  # no import: it pulls in gymnasium
     if found is None or not found.submodule_search_locations:
         raise FileNotFoundError("gymnasium-robotics is not installed; set EnvConfig.panda_xml")

@@ -1,0 +1,207 @@
+"""Demonstrations from the scripted expert: generation, storage, loading.
+
+``python -m svm_jax.data.demos --preset tiny`` rolls the expert out in batched
+MJX worlds, writes the episodes and prints the success rate and spatial error
+per task family.
+
+On-disk format (a directory):
+- ``episodes.npz``: arrays with leading axes [N, T] (episodes, control steps):
+  ``rgb`` uint8 [N, T, H, W, 3]; ``depth`` float16 [N, T, H, W, 1] (metres);
+  ``boxes`` [N, T, K, 4]; ``box_mask`` [N, T, K]; ``poses`` [N, T, K, K, 4];
+  ``proprio`` [N, T, P]; ``actions`` [N, T, 7] in [-1, 1]; ``valid`` [N, T]
+  (1 while the episode runs); per episode ``tokens`` [N, L] int32,
+  ``token_mask`` [N, L], ``success`` [N], ``spatial_error_cm`` [N],
+  ``subtasks`` [N], ``n_subtasks`` [N], ``bank_index`` [N].
+- ``meta.json``: split, preset, seed, the env config, and per episode the
+  instruction text, the task spec (JSON form of ``svm_jax.env.spec``), the
+  scene (colour, shape, size per catalogue slot) and the task family.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()  # before jax is imported
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from svm_jax.config import EnvConfig, get_preset  # noqa: E402
+from svm_jax.env import expert as expert_lib  # noqa: E402
+from svm_jax.env import rollout, tabletop  # noqa: E402
+from svm_jax.env.spec import ChainSpec  # noqa: E402
+
+OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
+
+
+def family_of(spec: Any) -> str:
+    return "long_horizon" if isinstance(spec, ChainSpec) else spec.family
+
+
+def expert_actor(env: tabletop.TabletopEnv) -> tuple[rollout.ActFn, expert_lib.ExpertState]:
+    ex = expert_lib.Expert(env)
+
+    def act(state, carry, key):
+        del key
+        return ex.act(state, carry)
+
+    return act, expert_lib.init()
+
+
+def generate(
+    env: tabletop.TabletopEnv,
+    episodes: int,
+    batch: int,
+    seed: int,
+    steps: int,
+    record_obs: bool = True,
+    progress: bool = True,
+) -> dict[str, np.ndarray]:
+    """Roll the expert out on ``episodes`` bank draws; numpy arrays as on disk."""  # fmt: skip
+    act, carry0 = expert_actor(env)
+    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs))
+    chunks: dict[str, list[np.ndarray]] = defaultdict(list)
+    key = jax.random.PRNGKey(seed)
+    t0 = time.time()
+    for start in range(0, episodes, batch):
+        key, k = jax.random.split(key)
+        final, traj = run(jax.random.split(k, batch), carry0)
+        n = min(batch, episodes - start)
+        ep = final.info["ep"]
+        out = {
+            "actions": traj.action, "valid": traj.valid, "tokens": ep.tokens,
+            "token_mask": ep.token_mask, "bank_index": ep.index,
+            **{m: final.metrics[m] for m in ("success", "spatial_error_cm", "subtasks", "n_subtasks")},
+        }  # fmt: skip
+        if record_obs:
+            obs = traj.obs
+            out |= {f: getattr(obs, f) for f in OBS_FIELDS}
+            out["rgb"] = jnp.round(obs.rgb * 255).astype(jnp.uint8)
+            out["depth"] = obs.depth.astype(jnp.float16)
+        for name, v in out.items():
+            chunks[name].append(np.asarray(v)[:n])
+        if progress:
+            done = min(start + batch, episodes)
+            rate = np.concatenate(chunks["success"]).mean()
+            print(
+                f"  {done}/{episodes} episodes, {time.time() - t0:.0f}s, success {rate:.2f}",
+                flush=True,
+            )
+    return {k: np.concatenate(v) for k, v in chunks.items()}
+
+
+def save(
+    out_dir: str | Path, data: dict[str, np.ndarray], env: tabletop.TabletopEnv, meta: dict
+) -> None:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out / "episodes.tmp.npz", **data)
+    os.replace(out / "episodes.tmp.npz", out / "episodes.npz")
+    bank = env.bank
+    idx = data["bank_index"].tolist()
+    meta = meta | {
+        "env": dataclasses.asdict(env.cfg),
+        "instructions": [bank.instructions[i] for i in idx],
+        "specs": [bank.specs[i].to_json() for i in idx],
+        "families": [family_of(bank.specs[i]) for i in idx],
+        "scenes": [[dataclasses.asdict(o) for o in bank.scenes[i]] for i in idx],
+        "on_table": [bank.on_table[i].tolist() for i in idx],
+    }
+    (out / "meta.json").write_text(json.dumps(meta, indent=1))
+
+
+def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """(arrays, meta) of a demonstration directory; errors name a missing file."""
+    p = Path(path)
+    for f in ("episodes.npz", "meta.json"):
+        if not (p / f).exists():
+            raise FileNotFoundError(f"demonstrations: {p / f} does not exist")
+    with np.load(p / "episodes.npz") as z:
+        data = {k: z[k] for k in z.files}
+    return data, json.loads((p / "meta.json").read_text())
+
+
+def batches(
+    data: dict[str, np.ndarray], batch: int, window: int, seed: int, successful_only: bool = True
+):
+    """Endless shuffled training batches of ``window``-step windows.
+
+    Yields dicts of arrays [batch, window, ...] (per-episode fields broadcast to
+    [batch, ...]) plus ``valid`` [batch, window]; windows start inside valid steps.
+    """
+    rng = np.random.default_rng(seed)
+    ok = data["success"] > 0 if successful_only else np.ones(len(data["success"]), bool)
+    eps = np.flatnonzero(ok)
+    if len(eps) == 0:
+        raise ValueError("demonstrations: no successful episode to train on")
+    lengths = data["valid"].sum(1).astype(int)
+    per_step = [k for k in data if data[k].ndim >= 2 and data[k].shape[1] == data["valid"].shape[1]]
+    while True:
+        e = rng.choice(eps, size=batch)
+        starts = np.array([rng.integers(0, max(lengths[i] - window, 0) + 1) for i in e])
+        t = starts[:, None] + np.arange(window)[None]
+        t = np.minimum(t, data["valid"].shape[1] - 1)
+        out = {k: data[k][e[:, None], t] for k in per_step}
+        out |= {k: data[k][e] for k in data if k not in per_step}
+        yield out
+
+
+def report(data: dict[str, np.ndarray], families: list[str]) -> list[dict]:
+    """Success, spatial error and length per task family (and overall)."""
+    rows = []
+    fams = np.array(families)
+    for fam in sorted(set(families)) + ["all"]:
+        sel = np.ones(len(fams), bool) if fam == "all" else fams == fam
+        succ = data["success"][sel]
+        rows.append({
+            "family": fam, "episodes": int(sel.sum()), "success": float(succ.mean()),
+            "spatial_error_cm": float(np.mean(data["spatial_error_cm"][sel])),
+            "subtasks": float(np.mean(data["subtasks"][sel] / np.maximum(data["n_subtasks"][sel], 1))),
+            "length": float(data["valid"][sel].sum(1).mean()),
+        })  # fmt: skip
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--split", default="seen", choices=["seen", "unseen", "long_horizon"])
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=0, help="control steps (0: the config's)")
+    ap.add_argument("--out", default="", help="directory to write (empty: do not write)")
+    ap.add_argument("--no-obs", action="store_true", help="skip rendering (success rates only)")
+    args = ap.parse_args(argv)
+    cfg: EnvConfig = get_preset(args.preset).env
+    if args.no_obs:
+        cfg = dataclasses.replace(cfg, obs_mode="state")
+    env = tabletop.TabletopEnv(cfg, args.split, seed=args.seed)
+    steps = args.steps or (
+        cfg.long_horizon_steps if args.split == "long_horizon" else cfg.episode_steps
+    )
+    print(
+        f"expert on {args.split} ({args.preset}): {args.episodes} episodes x {steps} steps, batch {args.batch}"
+    )
+    data = generate(env, args.episodes, args.batch, args.seed, steps, record_obs=not args.no_obs)
+    families = [family_of(env.bank.specs[i]) for i in data["bank_index"]]
+    rows = report(data, families)
+    for r in rows:
+        print(json.dumps(r))
+    if args.out:
+        save(args.out, data, env, {"split": args.split, "preset": args.preset, "seed": args.seed})
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

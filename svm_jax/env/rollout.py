@@ -1,0 +1,61 @@
+"""Batched closed-loop rollouts: ``vmap`` over environments, ``lax.scan`` over time."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+
+from svm_jax.env.tabletop import TabletopEnv
+
+ActFn = Callable[[State, Any, jax.Array], tuple[jax.Array, Any]]
+"""(env state, actor carry, key) -> (action [7], actor carry), for ONE environment."""
+
+
+class Trajectory(NamedTuple):
+    """Per step, leading axes [B, T]: the observation the action was chosen from,
+    the action, the reward, and whether the episode was still running (valid)."""
+
+    obs: Any
+    action: jax.Array
+    reward: jax.Array
+    valid: jax.Array
+
+
+def make_rollout(env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = True):
+    """A jittable ``run(keys [B], carry0) -> (final State, Trajectory)``.
+
+    ``carry0`` is the actor's initial carry for one environment (broadcast over B).
+    After an episode is done it keeps stepping, but ``valid`` is 0 and metrics
+    stop changing (success and completed subtasks never decrease).
+    """
+
+    def one(key: jax.Array, carry0: Any) -> tuple[State, Trajectory]:
+        k_reset, k_act = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(c, k):
+            state, carry, alive = c
+            action, carry = act(state, carry, k)
+            nxt = env.step(state, action)
+            out = (state.obs if record_obs else None, action, nxt.reward, alive)
+            frozen = jax.tree.map(
+                lambda a, b: jnp.where(alive > 0, a, b), nxt.metrics, state.metrics
+            )
+            nxt = nxt.replace(metrics=frozen)
+            alive = alive * (1.0 - nxt.done)
+            return (nxt, carry, alive), out
+
+        keys = jax.random.split(k_act, steps)
+        (state, _, _), (obs, action, reward, valid) = jax.lax.scan(
+            body, (state, carry0, jnp.ones(())), keys
+        )
+        return state, Trajectory(obs, action, reward, valid)
+
+    def run(keys: jax.Array, carry0: Any) -> tuple[State, Trajectory]:
+        return jax.vmap(one, in_axes=(0, None))(keys, carry0)
+
+    return run
