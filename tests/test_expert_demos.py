@@ -1,0 +1,76 @@
+"""The scripted expert on real MJX physics, and the demonstration format and loader.
+
+One compiled rollout (4 worlds, rendering on) serves every test here: MJX
+compiles take minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from svm_jax.config import PROPRIO_DIM, get_preset
+from svm_jax.data import demos
+from svm_jax.env import bank as bank_lib
+from svm_jax.env import tabletop
+
+FAMILIES = ("place_offset", "stack", "inside")
+EPISODES = 4
+
+
+@pytest.fixture(scope="module")
+def run():
+    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16)
+    bank = bank_lib.sample_bank(cfg, "seen", 16, seed=3, families=FAMILIES)
+    env = tabletop.TabletopEnv(cfg, "seen", bank=bank)
+    data = demos.generate(env, EPISODES, EPISODES, seed=0, steps=cfg.episode_steps, progress=False)
+    return env, data
+
+
+def test_expert_solves_seen_pick_and_place_tasks(run):
+    env, data = run
+    # 3 of 4 with a fixed seed; the measured rate over 200+ episodes is in BUILD_NOTES.md
+    assert data["success"].sum() >= 3, data["success"]
+    done = data["success"] > 0
+    assert np.all(data["spatial_error_cm"][done] < 3.0)
+    assert np.all(data["subtasks"][done] == data["n_subtasks"][done])
+
+
+def test_demo_arrays_have_the_documented_shapes(run):
+    env, data = run
+    n, t, h, k = EPISODES, env.cfg.episode_steps, env.cfg.image_size, env.cfg.max_objects
+    assert data["rgb"].shape == (n, t, h, h, 3) and data["rgb"].dtype == np.uint8
+    assert data["depth"].shape == (n, t, h, h, 1) and data["depth"].dtype == np.float16
+    assert data["boxes"].shape == (n, t, k, 4) and data["poses"].shape == (n, t, k, k, 4)
+    assert data["proprio"].shape == (n, t, PROPRIO_DIM)
+    assert data["actions"].shape == (n, t, 7) and np.all(np.abs(data["actions"]) <= 1.0)
+    assert data["tokens"].shape == (n, env.cfg.instruction_len)
+    # valid is 1 then 0: an episode stops counting once it is done
+    v = data["valid"]
+    assert np.all(np.diff(v, axis=1) <= 0) and np.all(v[:, 0] == 1)
+    # on-table objects are seen by the camera at the start
+    on = env.bank.on_table[data["bank_index"]]
+    assert np.all(data["box_mask"][:, 0][on] == 1) and np.all(data["box_mask"][:, 0][~on] == 0)
+    assert 0.3 < data["depth"][:, 0].astype(np.float32).mean() < 2.0
+
+
+def test_demos_round_trip_through_disk_and_loader(run, tmp_path):
+    env, data = run
+    demos.save(tmp_path, data, env, {"split": "seen"})
+    loaded, meta = demos.load(tmp_path)
+    assert set(loaded) == set(data)
+    np.testing.assert_array_equal(loaded["actions"], data["actions"])
+    assert len(meta["instructions"]) == EPISODES and len(meta["specs"]) == EPISODES
+    assert all(f in FAMILIES for f in meta["families"])
+    batch = next(demos.batches(loaded, batch=3, window=8, seed=0))
+    assert batch["actions"].shape == (3, 8, 7) and batch["rgb"].shape[:2] == (3, 8)
+    assert batch["tokens"].shape == (3, env.cfg.instruction_len)
+    assert np.all(batch["valid"] == 1)  # windows start inside the valid steps
+    assert np.all(loaded["success"][np.isin(loaded["bank_index"], loaded["bank_index"])] >= 0)
+
+
+def test_load_names_the_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="episodes.npz"):
+        demos.load(tmp_path)
