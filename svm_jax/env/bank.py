@@ -34,7 +34,8 @@ from svm_jax.env.tasks import FAMILY_ID, MAX_CHAIN, ROW_GAP
 MAX_PRIMS = 2 * MAX_CHAIN
 PICKPLACE, PUSH = 1, 2
 DISTRACTORS = {"none": (3, 4), "medium": (5, 6), "high": (7, 8)}
-CLEARANCE = 0.015
+CLEARANCE = 0.02
+"""Least gap between object footprints on the table (twice this) and around targets."""
 REACH_LO = np.array([0.28, -0.30])
 REACH_HI = np.array([0.74, 0.30])
 

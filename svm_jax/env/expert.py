@@ -24,6 +24,8 @@ PAD_HALF = 0.03
 """Half height of the finger pads: the grip site may not go lower than this."""
 MIN_GRIP_Z = PAD_HALF + 0.004
 CLEAR_Z = 0.12
+FINGER_REACH = 0.045
+"""Distance from the grip centre to an open finger pad's centre."""
 ROUND, SQUARE, LONG = 0, 1, 2
 _SYM = {"cube": SQUARE, "brick": LONG, "spoon": LONG, "plate": SQUARE, "bowl": SQUARE}
 
@@ -62,11 +64,33 @@ class Expert:
         self.home_axis_yaw = float(np.arctan2(ax[1], ax[0]))
         self.home_rot = jnp.asarray(r0, jnp.float32)
 
-    def _desired_rot(self, yaw_obj: jax.Array, sym: jax.Array) -> jax.Array:
-        """Hand rotation that closes the fingers across the object (mod its symmetry)."""
-        want = yaw_obj + jnp.where(sym == LONG, jnp.pi / 2, 0.0)
-        period = jnp.where(sym == SQUARE, jnp.pi / 2, jnp.pi)
-        delta = jnp.where(sym == ROUND, 0.0, _wrap(want - self.home_axis_yaw, period))
+    def _grasp_delta(self, obj, pos, yaw, on_table, current_delta) -> jax.Array:
+        """Hand yaw offset from home that closes the fingers across the object.
+
+        Among the grasps the object's symmetry allows (1 for long objects, 2 for
+        square, 6 for round ones) take the one whose open fingers land farthest
+        from the neighbours, with a small preference for the current yaw.
+        """
+        sym = self.sym[obj]
+        want = yaw[obj] + jnp.where(sym == LONG, jnp.pi / 2, 0.0) - self.home_axis_yaw
+        base = jnp.where(
+            sym == ROUND, 0.0, _wrap(want, jnp.where(sym == SQUARE, jnp.pi / 2, jnp.pi))
+        )
+        j = jnp.arange(6)
+        step = jnp.where(sym == ROUND, jnp.pi / 6, jnp.pi / 2)
+        n_ok = jnp.where(sym == ROUND, 6, jnp.where(sym == SQUARE, 2, 1))
+        cand = _wrap(base + j * step, jnp.pi)
+        axis_yaw = cand + self.home_axis_yaw
+        axis = jnp.stack([jnp.cos(axis_yaw), jnp.sin(axis_yaw)], -1)  # [6, 2]
+        fingers = pos[obj, :2] + axis[:, None, :] * jnp.array([[FINGER_REACH], [-FINGER_REACH]])
+        gap = jnp.linalg.norm(fingers[:, :, None, :] - pos[None, None, :, :2], axis=-1)
+        gap = gap - self.env.geom.half_w[None, None, :]
+        others = on_table & (jnp.arange(pos.shape[0]) != obj)
+        clear = jnp.min(jnp.where(others[None, None, :], gap, 1.0), axis=(1, 2))
+        score = jnp.minimum(clear, 0.05) - 0.02 * jnp.abs(_wrap(cand - current_delta, 2 * jnp.pi))
+        return cand[jnp.argmax(jnp.where(j < n_ok, score, -jnp.inf))]
+
+    def _rot(self, delta: jax.Array) -> jax.Array:
         c, s = jnp.cos(delta), jnp.sin(delta)
         rz = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return rz @ self.home_rot
@@ -93,7 +117,9 @@ class Expert:
         behind = po[:2] - u * (hw[obj] + 0.05)
         comp = g[:2] + (tgt - po[:2])  # hand xy that puts the held object over the target
         place_gz = g[2] + (off[2] - po[2]) + 0.004
-        rot_obj = self._desired_rot(yaw[obj], self.sym[obj])
+        r_rel = ep.target_rot @ self.home_rot.T
+        current_delta = jnp.arctan2(r_rel[1, 0], r_rel[0, 0])
+        rot_obj = self._rot(self._grasp_delta(obj, pos, yaw, ep.on_table, current_delta))
         rot_home = self.home_rot
         t = es.timer
         near = lambda a, b, tol: jnp.linalg.norm(a - b) < tol

@@ -262,11 +262,12 @@ def _add_object(spec: mujoco.MjSpec, slot: int, obj: ObjectType, park: np.ndarra
         parts.append(dict(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[h, 0, 0]))
     else:
         raise ValueError(f"no geometry for shape {obj.shape!r}")
-    total = sum(1 for _ in parts)
+    # mass split over the parts; the spoon's head is light so that its centre of
+    # mass stays near the handle's middle (the body origin), where it is grasped
+    share = [0.9, 0.1] if obj.shape == "spoon" else [1.0 / len(parts)] * len(parts)
     for i, p in enumerate(parts):
-        body.add_geom(
-            name=f"obj{slot}_g{i}", mass=obj.mass / total, rgba=[0.5, 0.5, 0.5, 1], **g, **p
-        )
+        m = obj.mass * share[i]
+        body.add_geom(name=f"obj{slot}_g{i}", mass=m, rgba=[0.5, 0.5, 0.5, 1], **g, **p)
 
 
 def park_position(slot: int) -> np.ndarray:
