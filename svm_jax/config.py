@@ -192,12 +192,69 @@ class ModelConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class CotrlConfig:
+    """CoT-RL (paper sec. 3.3; owned by ``svm_jax.cotrl``). Defaults are the ``tiny`` preset.
+
+    Shapes: candidates K = beam_width, horizon T = beam_horizon; symbols [K, T];
+    summaries [K, summary_len + 1] token ids. PPO defaults are the paper's
+    (AdamW 3e-4, gradient clipping 1.0); values it does not give are PPO's usual.
+    """
+
+    quant_deadband: float = 0.1
+    """|action component| (normalised units) at or below which a step is "stay"."""
+    sum_d_model: int = 64
+    """Width of the summarizer's symbol encoder (paper: 256); projected to the T5 width."""
+    sum_layers: int = 2
+    """Symbol-encoder depth (paper: 2)."""
+    sum_heads: int = 4
+    sum_mlp_ratio: int = 4
+    sum_t5_d_model: int = 64
+    """Width of the summarizer's T5 text decoder (paper preset: T5-small, 512)."""
+    sum_t5_layers: int = 2
+    """T5 encoder and decoder blocks (T5-small: 6; only the decoder is used)."""
+    sum_t5_heads: int = 4
+    sum_t5_d_kv: int = 16
+    sum_t5_d_ff: int = 128
+    sum_t5_dir: str = ""
+    """Local HF T5 checkpoint directory for the text decoder; empty = random init."""
+    sum_max_runs: int = 32
+    """Symbol slots the summarizer reads (runs after merging; longer inputs truncated)."""
+    summary_len: int = 24
+    """Tokens the summarizer writes (greedy, fixed buffer)."""
+    sum_lr: float = 1e-3
+    phi_lr: float = 1e-3
+    phi_temperature: float = 0.07
+    """InfoNCE temperature of the framework-trained reward encoder phi."""
+    clip_w: float = 2.5
+    """CLIPScore weight w (Hessel et al.): w * max(cos, 0)."""
+    task_reward_weight: float = 0.0
+    """Weight of the task term (success, spatial error); 0 = the paper's CLIPScore only."""
+    spatial_error_scale: float = 0.05
+    """Metres of final spatial error at which the task term's error part halves."""
+    beam_width: int = 4
+    """K candidate action sequences."""
+    beam_horizon: int = 8
+    """T control steps per candidate."""
+    beam_samples: int = 4
+    """Actions sampled per candidate per depth before the top-K."""
+    clip_eps: float = 0.2
+    value_coef: float = 0.5
+    entropy_coef: float = 0.01
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    max_grad_norm: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "tiny"
     seed: int = 0
     env: EnvConfig = EnvConfig()
     text: TextConfig = TextConfig()
     model: ModelConfig = ModelConfig()
+    cotrl: CotrlConfig = CotrlConfig()
 
 
 PRESETS: dict[str, Config] = {
@@ -228,6 +285,15 @@ PRESETS: dict[str, Config] = {
             geo_hidden=256,
             fusion_heads=12,
             tf_heads=12,
+        ),
+        cotrl=CotrlConfig(
+            sum_d_model=256,
+            sum_heads=8,
+            sum_t5_d_model=512,
+            sum_t5_layers=6,
+            sum_t5_heads=8,
+            sum_t5_d_kv=64,
+            sum_t5_d_ff=2048,
         ),
     ),
 }
