@@ -256,7 +256,7 @@ class TabletopEnv(Env):
         reward = completed.astype(jnp.float32) + 5.0 * shaped
         return state.replace(
             pipeline_state=d, obs=obs, reward=reward, done=done.astype(jnp.float32),
-            metrics=self._metrics(d, ep), info=dict(state.info, ep=ep),
+            metrics=dict(state.metrics, **self._metrics(d, ep)), info=dict(state.info, ep=ep),
         )  # fmt: skip
 
     # ----- pieces ---------------------------------------------------------------------
