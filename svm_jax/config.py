@@ -211,7 +211,7 @@ class CotrlConfig:
     sum_t5_d_model: int = 64
     """Width of the summarizer's T5 text decoder (paper preset: T5-small, 512)."""
     sum_t5_layers: int = 2
-    """T5 encoder and decoder blocks (T5-small: 6; only the decoder is used)."""
+    """T5 decoder blocks (T5-small: 6); a random init builds no T5 encoder (symbols have their own)."""
     sum_t5_heads: int = 4
     sum_t5_d_kv: int = 16
     sum_t5_d_ff: int = 128

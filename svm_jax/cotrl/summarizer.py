@@ -1,0 +1,328 @@
+"""The trajectory Summarizer (paper eqs. 8-9): symbols -> a short past-tense text.
+
+    S_k = Decoder(Enc(a~_1:T))
+
+``Enc`` is a small pre-LN transformer encoder (2 layers; width 256 in the paper
+preset) over the merged symbols of ``quantize.quantize_runs``; each run is the
+sum of a symbol embedding, a run-length bucket embedding (1-2 / 3-7 / 8+ steps:
+the thresholds of ``describe_motion``'s "a little" / "a lot") and a learned
+position. Its states are projected to the width of a T5 decoder
+(``svm_jax.text``; T5-small sizes in the paper preset, random init unless
+``cfg.cotrl.sum_t5_dir`` names a local checkpoint) that cross-attends to them.
+The T5 encoder stack is not built for a random init (symbols have their own).
+
+Training (eq. 9) is teacher-forced cross-entropy on (demonstration symbols,
+description) pairs; ``demo_pairs`` builds them from a demonstration directory:
+``language.description(spec, scene)`` for successful episodes,
+``language.describe_motion`` of the quantized actions for the others.
+Decoding is greedy into a fixed buffer (jittable).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from svm_jax.config import Config, TextConfig
+from svm_jax.cotrl import quantize as q
+from svm_jax.text.api import build_seq2seq
+from svm_jax.text.layers import attention, key_mask
+from svm_jax.text.t5 import greedy_decode
+
+LENGTH_BUCKETS = (0, 1, 3, 8)
+"""Run length n -> bucket = #{b in LENGTH_BUCKETS[1:] : n >= b} (0 = padding)."""
+
+
+class SummaryBatch(NamedTuple):
+    """Paired data: symbols, lengths, mask [N, S] (runs); targets, target_mask [N, L] (tokens)."""
+
+    symbols: jax.Array
+    lengths: jax.Array
+    mask: jax.Array
+    targets: jax.Array
+    target_mask: jax.Array
+
+
+def text_config(cfg: Config) -> TextConfig:
+    """The TextConfig of the summarizer's T5 (sizes from cfg.cotrl, vocab from cfg.text)."""
+    c = cfg.cotrl
+    return dataclasses.replace(
+        cfg.text,
+        d_model=c.sum_t5_d_model,
+        num_layers=0,
+        num_decoder_layers=c.sum_t5_layers,
+        num_heads=c.sum_t5_heads,
+        d_kv=c.sum_t5_d_kv,
+        d_ff=c.sum_t5_d_ff,
+        t5_dir=c.sum_t5_dir,
+    )
+
+
+def length_bucket(lengths: jax.Array) -> jax.Array:
+    """int32 run lengths [...] -> buckets [...] in 0..3."""
+    edges = jnp.asarray(LENGTH_BUCKETS[1:], jnp.int32)
+    return jnp.sum(lengths[..., None] >= edges, axis=-1).astype(jnp.int32)
+
+
+class _Block(nnx.Module):
+    """x + attn(ln x), then x + mlp(ln x)."""
+
+    def __init__(self, d: int, heads: int, mlp_ratio: int, rngs: nnx.Rngs):
+        self.ln1, self.ln2 = nnx.LayerNorm(d, rngs=rngs), nnx.LayerNorm(d, rngs=rngs)
+        self.qkv = nnx.Linear(d, 3 * d, rngs=rngs)
+        self.out = nnx.Linear(d, d, rngs=rngs)
+        self.fc1 = nnx.Linear(d, mlp_ratio * d, rngs=rngs)
+        self.fc2 = nnx.Linear(mlp_ratio * d, d, rngs=rngs)
+        self.heads = heads
+
+    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+        """x: [N, S, d]; mask bool [N, 1, 1, S] -> [N, S, d]."""
+        n, s, d = x.shape
+        qkv = self.qkv(self.ln1(x)).reshape(n, s, 3, self.heads, d // self.heads)
+        h = attention(
+            qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], mask, scale=(d // self.heads) ** -0.5
+        )
+        x = x + self.out(h.reshape(n, s, d))
+        return x + self.fc2(jax.nn.gelu(self.fc1(self.ln2(x))))
+
+
+class SymbolEncoder(nnx.Module):
+    """Enc of eq. 8: runs (symbol, length bucket, position) -> states [N, S, d_out]."""
+
+    def __init__(
+        self,
+        d: int,
+        layers: int,
+        heads: int,
+        mlp_ratio: int,
+        max_runs: int,
+        d_out: int,
+        *,
+        rngs: nnx.Rngs,
+    ):
+        init = nnx.initializers.normal(0.02)
+        self.symbol = nnx.Embed(q.VOCAB_SIZE, d, embedding_init=init, rngs=rngs)
+        self.length = nnx.Embed(len(LENGTH_BUCKETS), d, embedding_init=init, rngs=rngs)
+        self.position = nnx.Embed(max_runs, d, embedding_init=init, rngs=rngs)
+        self.blocks = nnx.List([_Block(d, heads, mlp_ratio, rngs) for _ in range(layers)])
+        self.ln = nnx.LayerNorm(d, rngs=rngs)
+        self.proj = nnx.Linear(d, d_out, rngs=rngs)
+        self.max_runs = max_runs
+
+    def __call__(self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array) -> jax.Array:
+        """symbols, lengths, mask: [N, S] with S <= max_runs -> [N, S, d_out]."""
+        s = symbols.shape[1]
+        x = self.symbol(symbols) + self.length(length_bucket(lengths))
+        x = x + self.position(jnp.arange(s))[None]
+        att = key_mask(mask)
+        for block in self.blocks:
+            x = block(x, att)
+        return self.proj(self.ln(x))
+
+
+class Summarizer(nnx.Module):
+    """Symbol encoder + T5 text decoder (``self.t5``; its decoder and lm_head are used)."""
+
+    def __init__(self, cfg: Config, *, rngs: nnx.Rngs):
+        c = cfg.cotrl
+        self.t5 = build_seq2seq(text_config(cfg), rngs=rngs)
+        d_out = self.t5.config.d_model
+        self.encoder = SymbolEncoder(
+            c.sum_d_model,
+            c.sum_layers,
+            c.sum_heads,
+            c.sum_mlp_ratio,
+            c.sum_max_runs,
+            d_out,
+            rngs=rngs,
+        )
+
+    def encode(
+        self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """Runs [N, S] (truncated to max_runs) -> (states [N, S', d_t5], mask [N, S'])."""
+        m = self.encoder.max_runs
+        symbols, lengths, mask = symbols[:, :m], lengths[:, :m], mask[:, :m]
+        return self.encoder(symbols, lengths, mask), mask
+
+    def __call__(
+        self, symbols, lengths, mask, dec_ids: jax.Array, dec_mask: jax.Array | None = None
+    ) -> jax.Array:
+        """Teacher-forced logits [N, L, vocab] for decoder inputs dec_ids [N, L]."""
+        enc, enc_mask = self.encode(symbols, lengths, mask)
+        return self.t5.decode(dec_ids, enc, enc_mask, dec_mask)
+
+
+def build(cfg: Config, rngs: nnx.Rngs) -> Summarizer:
+    return Summarizer(cfg, rngs=rngs)
+
+
+def shift_right(targets: jax.Array, start_id: int) -> jax.Array:
+    """Decoder inputs [N, L]: start token then targets[:, :-1]."""
+    start = jnp.full_like(targets[:, :1], start_id)
+    return jnp.concatenate([start, targets[:, :-1]], axis=1)
+
+
+def loss_fn(model: Summarizer, batch: SummaryBatch) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Eq. 9: -sum_t log p(w_t | w_<t, symbols), averaged over real tokens (for the optimiser).
+
+    Metrics: ``loss`` (per token), ``nll_per_text`` (eq. 9's sum, mean over texts),
+    ``token_accuracy`` (teacher-forced argmax).
+    """
+    dec_in = shift_right(batch.targets, model.t5.config.decoder_start_token_id)
+    logits = model(batch.symbols, batch.lengths, batch.mask, dec_in)
+    nll = optax.softmax_cross_entropy_with_integer_labels(logits, batch.targets)
+    w = batch.target_mask.astype(jnp.float32)
+    loss = jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0)
+    acc = jnp.sum((jnp.argmax(logits, -1) == batch.targets) * w) / jnp.maximum(jnp.sum(w), 1.0)
+    metrics = {
+        "loss": loss,
+        "nll_per_text": jnp.mean(jnp.sum(nll * w, axis=1)),
+        "token_accuracy": acc,
+    }
+    return loss, metrics
+
+
+def make_optimizer(
+    lr: float, weight_decay: float = 1e-4, max_grad_norm: float = 1.0
+) -> optax.GradientTransformation:
+    return optax.chain(
+        optax.clip_by_global_norm(max_grad_norm), optax.adamw(lr, weight_decay=weight_decay)
+    )
+
+
+def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation):
+    """A jitted step(params, opt_state, batch) -> (params, opt_state, metrics)."""
+
+    def step(params: nnx.State, opt_state: Any, batch: SummaryBatch):
+        def f(p):
+            return loss_fn(nnx.merge(graphdef, p), batch)
+
+        grads, metrics = jax.grad(f, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, metrics
+
+    return jax.jit(step, donate_argnums=(0, 1))
+
+
+def train_summarizer(
+    model: Summarizer,
+    data: SummaryBatch,
+    *,
+    steps: int,
+    batch_size: int,
+    lr: float = 1e-3,
+    seed: int = 0,
+) -> tuple[Summarizer, list[dict[str, float]]]:
+    """AdamW on eq. 9 over random minibatches of ``data`` (host loop, jitted step).
+
+    Returns the trained model and the per-step metrics (host floats).
+    """
+    graphdef, params = nnx.split(model)
+    tx = make_optimizer(lr)
+    opt_state = tx.init(params)
+    step = make_train_step(graphdef, tx)
+    rng = np.random.default_rng(seed)
+    n = data.symbols.shape[0]
+    host = jax.tree.map(np.asarray, data)
+    history = []
+    for _ in range(steps):
+        idx = rng.choice(n, size=batch_size, replace=n < batch_size)
+        batch = jax.tree.map(lambda a, idx=idx: jnp.asarray(a[idx]), host)
+        params, opt_state, metrics = step(params, opt_state, batch)
+        history.append(metrics)
+    history = [{k: float(v) for k, v in m.items()} for m in jax.device_get(history)]
+    return nnx.merge(graphdef, params), history
+
+
+def summarize(
+    graphdef: nnx.GraphDef,
+    params: nnx.State,
+    symbols: jax.Array,
+    lengths: jax.Array,
+    mask: jax.Array,
+    max_new_tokens: int,
+) -> jax.Array:
+    """Greedy S_k (eq. 8): runs [N, S] -> int32 tokens [N, max_new_tokens + 1] (start token first)."""
+    model = nnx.merge(graphdef, params)
+    enc, enc_mask = model.encode(symbols, lengths, mask)
+    return greedy_decode(model.t5, enc, enc_mask, max_new_tokens)
+
+
+def summary_mask(tokens: jax.Array, eos_id: int = 1) -> jax.Array:
+    """Tokens [N, T+1] from ``summarize`` -> (ids [N, T], mask [N, T]) through the first eos.
+
+    The start token is dropped; a row without eos keeps all T tokens.
+    """
+    ids = tokens[:, 1:]
+    after = jnp.cumsum(ids == eos_id, axis=1) - (ids == eos_id)
+    return ids, (after == 0).astype(jnp.int32)
+
+
+def to_batch(
+    runs: tuple[np.ndarray, np.ndarray, np.ndarray],
+    targets: np.ndarray,
+    target_mask: np.ndarray,
+    max_runs: int,
+) -> SummaryBatch:
+    """Host arrays -> a SummaryBatch with runs cut / padded to max_runs slots."""
+
+    def fit(a):
+        a = np.asarray(a)[:, :max_runs]
+        return np.pad(a, ((0, 0), (0, max_runs - a.shape[1])))
+
+    s, n, m = (fit(a).astype(np.int32) for a in runs)
+    return SummaryBatch(s, n, m, np.asarray(targets, np.int32), np.asarray(target_mask, np.int32))
+
+
+def demo_texts(
+    actions: np.ndarray,
+    valid: np.ndarray,
+    success: np.ndarray,
+    specs: Sequence[Any],
+    scenes: Sequence[Any],
+    deadband: float = 0.1,
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], list[str]]:
+    """Runs of each demonstration and its target text.
+
+    actions [N, T, 7], valid [N, T], success [N]; specs / scenes: N ``TaskSpec`` /
+    ``ChainSpec`` and scene tuples. Success -> ``description(spec, scene)``; else
+    ``describe_motion`` of the per-step primitives, naming the moved object.
+    """
+    from svm_jax.env import language
+    from svm_jax.env.spec import ChainSpec
+
+    runs = jax.device_get(q.quantize_runs(jnp.asarray(actions), jnp.asarray(valid), deadband))
+    texts = []
+    for i, (spec, scene) in enumerate(zip(specs, scenes, strict=True)):
+        if success[i] > 0:
+            texts.append(language.description(spec, scene))
+            continue
+        first = spec.tasks[0] if isinstance(spec, ChainSpec) else spec
+        obj = language.refer(first.objects[0], scene)
+        texts.append(language.describe_motion(q.expand(*(r[i] for r in runs)), obj=obj))
+    return runs, texts
+
+
+def demo_pairs(path: str, deadband: float = 0.1) -> tuple[tuple[np.ndarray, ...], list[str]]:
+    """``demo_texts`` of a demonstration directory (the ``svm_jax.data.demos`` format:
+    ``episodes.npz`` with actions / valid / success, ``meta.json`` with specs and scenes)."""
+    import json
+    from pathlib import Path
+
+    from svm_jax.env.spec import ObjectDesc, spec_from_json
+
+    p = Path(path)
+    meta = json.loads((p / "meta.json").read_text())
+    with np.load(p / "episodes.npz") as z:
+        actions, valid, success = z["actions"], z["valid"], z["success"]
+    specs = [spec_from_json(s) for s in meta["specs"]]
+    scenes = [tuple(ObjectDesc(**o) for o in sc) for sc in meta["scenes"]]
+    return demo_texts(actions, valid, success, specs, scenes, deadband)
