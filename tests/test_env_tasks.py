@@ -348,15 +348,10 @@ def test_bank_objects_on_the_table_do_not_overlap(bank):
         assert np.all(xy >= scene.WORKSPACE_LO) and np.all(xy <= scene.WORKSPACE_HI)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="bank._layout keeps centres apart by the inscribed half widths "
-    "(radius / sqrt 2 for cubes, plates, bowls) + 2 * CLEARANCE, but objects get a random "
-    "yaw: a bowl and a plate can overlap at their corners",
-)
-def test_bank_layouts_do_not_overlap_with_many_distractors():
-    """With 7-8 objects on the table, seed 7: entry 24 puts the plate 15.7 cm from the
-    bowl's centre (the bank asks for 6.0 + 5.3 + 4 = 15.3 cm); their yawed square
-    footprints (corner radii 7.5 and 8.8 cm) intersect."""
-    b = bank_lib.sample_bank(EnvConfig(distractors="high"), "seen", 25, seed=7)
+@pytest.mark.parametrize("seed", [7, 8])
+def test_bank_layouts_do_not_overlap_with_many_distractors(seed):
+    """7-8 objects on the table at random yaws: footprints never intersect (seed 7 once
+    put a plate's and a bowl's corners into each other when the layout used inscribed
+    half widths)."""
+    b = bank_lib.sample_bank(EnvConfig(distractors="high"), "seen", 60, seed=seed)
     assert _overlapping_pairs("seen", b) == []

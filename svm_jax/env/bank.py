@@ -171,13 +171,14 @@ def _simulate(prims, pos: np.ndarray, on: np.ndarray, cat) -> bool:
 
 
 def _layout(rng: np.random.Generator, on: np.ndarray, cat) -> np.ndarray | None:
-    _, hw, _ = geometry_arrays(cat)
+    """Non-overlapping positions: circumscribed footprints (any yaw) + CLEARANCE apart."""
+    r = np.array([o.radius for o in cat])
     pos = np.zeros((len(cat), 3), np.float32)
     placed: list[int] = []
     for k in np.flatnonzero(on):
         for _ in range(60):
             xy = rng.uniform(scene.WORKSPACE_LO, scene.WORKSPACE_HI)
-            if all(np.linalg.norm(xy - pos[j, :2]) > hw[k] + hw[j] + 2 * CLEARANCE for j in placed):
+            if all(np.linalg.norm(xy - pos[j, :2]) > r[k] + r[j] + CLEARANCE for j in placed):
                 break
         else:
             return None

@@ -48,7 +48,7 @@ class ObjectType:
     """Geometry of one catalogue object.
 
     half_height: centre height above the surface it rests on. radius: xy
-    footprint radius (for placement clearance). grip: width between the fingers
+    footprint radius, circumscribed (for placement clearance at any yaw). grip: width between the fingers
     when grasped (0 = not graspable). inner: half width of a container's inside.
     """
 
@@ -70,9 +70,9 @@ SEEN_CATALOGUE = (
     _cube("medium", 0.025),
     _cube("large", 0.030),
     ObjectType("can", "medium", 0.040, 0.026, 0.052, 0.12),
-    ObjectType("mug", "medium", 0.035, 0.040, 0.060, 0.15),
+    ObjectType("mug", "medium", 0.035, 0.042, 0.060, 0.15),
     ObjectType("plate", "large", 0.006, 0.075, 0.0, 0.20),
-    ObjectType("bowl", "large", 0.025, 0.085, 0.0, 0.40, inner=0.052),
+    ObjectType("bowl", "large", 0.025, 0.0877, 0.0, 0.40, inner=0.052),
     ObjectType("spoon", "small", 0.010, 0.075, 0.020, 0.04),
 )
 UNSEEN_CATALOGUE = (
@@ -82,8 +82,8 @@ UNSEEN_CATALOGUE = (
     ObjectType("bottle", "large", 0.060, 0.024, 0.048, 0.12),
     ObjectType("ball", "small", 0.024, 0.024, 0.048, 0.06),
     ObjectType("plate", "medium", 0.006, 0.065, 0.0, 0.18),
-    ObjectType("bowl", "medium", 0.025, 0.080, 0.0, 0.40, inner=0.047),
-    ObjectType("mug", "medium", 0.035, 0.040, 0.060, 0.15),
+    ObjectType("bowl", "medium", 0.025, 0.0806, 0.0, 0.40, inner=0.047),
+    ObjectType("mug", "medium", 0.035, 0.042, 0.060, 0.15),
 )
 CATALOGUES = {"seen": SEEN_CATALOGUE, "unseen": UNSEEN_CATALOGUE, "long_horizon": SEEN_CATALOGUE}
 
