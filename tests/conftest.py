@@ -8,9 +8,9 @@ session here and shared by the test modules.
 
 from __future__ import annotations
 
-import os
+from svm_jax.xla_flags import set_mjx_cpu_flags
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+set_mjx_cpu_flags()  # jaxlib < 0.11 only: 0.11 rejects the flag
 
 import pytest  # noqa: E402
 
