@@ -16,7 +16,9 @@ from svm_jax.models import Gates, build, gaussian_log_prob
 from svm_jax.models.testing import fast_rngs, random_obs, random_text
 
 _TINY = get_preset("tiny")
-CFG = replace(_TINY, model=replace(_TINY.model, vit_depth=1, resnet_blocks=(1, 1, 1, 1)))
+CFG = replace(
+    _TINY, model=replace(_TINY.model, vit_depth=1, resnet_blocks=(1, 1, 1, 1), decoder_layers=1)
+)
 K, T, S = 3, 4, 4
 
 
@@ -107,3 +109,33 @@ def test_samples_below_width_is_an_error():
             graphdef, params, jax.random.key(0), obs, tokens, mask, Gates.make(),
             width=4, horizon=2, samples=2,
         )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_env_beam_candidates_are_real_physics():
+    """K candidates in K batched MJX worlds: each final world equals replaying the
+    candidate's actions with env.step (slow: compiles physics + rendering)."""
+    from svm_jax.env import tabletop
+
+    env = tabletop.make("seen", task_bank_size=8, image_size=CFG.env.image_size)
+    graphdef, params, _, tokens, mask = _setup()
+
+    @jax.jit
+    def run(key):
+        state = env.reset(key)
+        out = beam.beam_search_env(
+            graphdef, params, key, env, state, tokens, mask, Gates.make(),
+            width=2, horizon=3, samples=2,
+        )  # fmt: skip
+
+        def replay(actions):
+            final, _ = jax.lax.scan(lambda s, a: (env.step(s, a), None), state, actions)
+            return final.obs.proprio
+
+        return out, jax.vmap(replay)(out.actions), beam.policy_obs(state.obs)
+
+    out, replayed, obs0 = run(jax.random.key(0))
+    np.testing.assert_allclose(out.world.obs.proprio, replayed, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out.obs.proprio[:, 0], np.broadcast_to(obs0.proprio, (2, 10)))
+    assert out.world.metrics["success"].shape == (2,)
+    assert np.all(np.asarray(out.world.info["ep"].steps) == 3)

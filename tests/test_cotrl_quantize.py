@@ -96,8 +96,9 @@ def test_quantize_is_jittable_and_vmappable_over_leading_axes():
     np.testing.assert_array_equal(s, sv)
     np.testing.assert_array_equal(m, mv)
     # reference: merge repeats in Python
+    per_step = np.asarray(jax.jit(q.step_symbols)(acts, valid))
     for i in range(2):
         for j in range(3):
-            steps = q.names(q.step_symbols(acts[i, j], valid[i, j]))
+            steps = q.names(per_step[i, j])
             merged = [x for k, x in enumerate(steps) if k == 0 or steps[k - 1] != x]
             assert q.names(s[i, j], m[i, j]) == merged

@@ -85,7 +85,7 @@ def test_trained_phi_ranks_true_description_for_heldout_paraphrases(tok):
     model = rw.build_phi(CFG, fast_rngs(0))
     sets = _hard_sets(48, seed=7, style="train")  # other scenes and specs than training
     before = _top1(tok, model, sets)
-    model, hist = rw.train_phi(model, train, steps=100, groups_per_batch=16, lr=2e-3)
+    model, hist = rw.train_phi(model, train, steps=60, groups_per_batch=16, lr=2e-3)
     after = _top1(tok, model, sets)
     canon = _top1(tok, model, _hard_sets(48, seed=8, style="canonical"))
     unseen_words = _top1(tok, model, _hard_sets(48, seed=9, style="heldout"))

@@ -53,9 +53,9 @@ def test_summarizer_learns_pairs_and_decodes_a_training_description(tok):
     data = sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs)
     model = sm.build(CFG, fast_rngs(0))
     t0 = time.time()
-    model, hist = sm.train_summarizer(model, data, steps=80, batch_size=16, lr=5e-3)
+    model, hist = sm.train_summarizer(model, data, steps=60, batch_size=16, lr=5e-3)
     first, last = hist[0]["loss"], np.mean([h["loss"] for h in hist[-5:]])
-    print(f"summarizer loss {first:.3f} -> {last:.4f} in 80 steps ({time.time() - t0:.1f}s)")
+    print(f"summarizer loss {first:.3f} -> {last:.4f} in 60 steps ({time.time() - t0:.1f}s)")
     assert last < 0.1 * first
 
     graphdef, params = nnx.split(model)
