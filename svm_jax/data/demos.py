@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=0, help="control steps (0: the config's)")
     ap.add_argument("--out", default="", help="directory to write (empty: do not write)")
     ap.add_argument("--no-obs", action="store_true", help="skip rendering (success rates only)")
+    ap.add_argument("--list-failures", action="store_true", help="print each failed episode")
     args = ap.parse_args(argv)
     cfg: EnvConfig = get_preset(args.preset).env
     if args.no_obs:
@@ -198,6 +199,13 @@ def main(argv: list[str] | None = None) -> None:
     rows = report(data, families)
     for r in rows:
         print(json.dumps(r))
+    if args.list_failures:
+        for i in np.flatnonzero(data["success"] == 0):
+            j = int(data["bank_index"][i])
+            print(json.dumps({"episode": int(i), "bank_index": j, "family": families[i],
+                              "instruction": env.bank.instructions[j],
+                              "spatial_error_cm": round(float(data["spatial_error_cm"][i]), 1),
+                              "subtasks": f"{data['subtasks'][i]:.0f}/{data['n_subtasks'][i]:.0f}"}))  # fmt: skip
     if args.out:
         save(args.out, data, env, {"split": args.split, "preset": args.preset, "seed": args.seed})
         print(f"wrote {args.out}")
