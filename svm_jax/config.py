@@ -237,6 +237,12 @@ class CotrlConfig:
     """T control steps per candidate."""
     beam_samples: int = 4
     """Actions sampled per candidate per depth before the top-K."""
+    num_envs: int = 2
+    """B worlds per CoT-RL train step (each proposes K candidates)."""
+    rollout_steps: int = 4
+    """Control steps the policy runs (mean actions) before the beam search starts."""
+    ppo_epochs: int = 2
+    """Gradient steps on each batch of candidates."""
     clip_eps: float = 0.2
     value_coef: float = 0.5
     entropy_coef: float = 0.01

@@ -1,0 +1,172 @@
+"""One CoT-RL update as ONE compiled program (a sketch; see ``make_train_step``).
+
+    rollout -> beam search -> quantize -> summarize -> reward -> PPO update
+
+1. B worlds are reset and the policy drives them for ``rollout_steps`` (mean
+   actions) to an observation O_t, carrying its decoder state.
+2. From each O_t, ``beam.beam_search_env`` proposes K candidates of horizon T,
+   executed in K batched MJX copies of that world.
+3. ``quantize.quantize_runs`` turns each candidate into merged symbols.
+4. The frozen Summarizer writes S_k greedily; the frozen phi embeds it.
+5. R_k = CLIPScore(phi(S_k), phi(T_goal)) (+ the weighted task term from the
+   candidate world's success and spatial error).
+6. Each candidate is a T-step episode with the terminal reward R_k; GAE gives
+   advantages from the policy's values; ``ppo_epochs`` AdamW steps on the
+   clipped surrogate re-score the candidates with ``beam.sequence_log_prob``.
+
+Frozen text lives in ``Frozen``: per task-bank entry the instruction encoding T
+for the policy ([N, L, d_text], from the frozen instruction encoder) and
+phi(T_goal) ([N, d_proj]), both computed once on the host (``frozen_tables``)
+and indexed by the episode's bank index inside the step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from svm_jax.config import Config
+from svm_jax.cotrl import beam, ppo, reward, summarizer
+from svm_jax.cotrl import quantize as q
+from svm_jax.models.fusion import Gates
+
+
+class TrainState(NamedTuple):
+    params: nnx.State
+    opt_state: Any
+    step: jax.Array
+
+
+class Frozen(NamedTuple):
+    """Frozen inputs: text tables [N_bank, ...] and the summarizer / phi parameters."""
+
+    text_tokens: jax.Array
+    text_mask: jax.Array
+    goal_emb: jax.Array
+    sum_params: nnx.State
+    phi_params: nnx.State
+
+
+def frozen_tables(
+    text_graphdef: nnx.GraphDef,
+    text_params: nnx.State,
+    phi_graphdef: nnx.GraphDef,
+    phi_params: nnx.State,
+    tok: Any,
+    instructions: list[str],
+    max_len: int,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Host side: T tokens [N, L, d], mask [N, L] and phi goal embeddings [N, d_proj]."""
+    from svm_jax.text import encode
+    from svm_jax.text.api import encode_text
+
+    ids, mask = (jnp.asarray(a) for a in encode(tok, instructions, max_len))
+    tokens, _ = jax.jit(encode_text, static_argnums=0)(text_graphdef, text_params, ids, mask)
+    goal = jax.jit(reward.embed, static_argnums=0)(phi_graphdef, phi_params, ids, mask)
+    return tokens, mask.astype(jnp.float32), goal
+
+
+def make_train_step(
+    cfg: Config,
+    env: Any,
+    policy_graphdef: nnx.GraphDef,
+    sum_graphdef: nnx.GraphDef,
+    phi_graphdef: nnx.GraphDef,
+    tx: optax.GradientTransformation,
+):
+    """A jitted ``train_step(ts, frozen, key) -> (ts, metrics)``; the config is static."""
+    c = cfg.cotrl
+    b, k, t = c.num_envs, c.beam_width, c.beam_horizon
+    gates = Gates.make()
+
+    def prefix(params, states, tt, tm):
+        """Policy-driven rollout of rollout_steps in B worlds -> (states, carry [B..], prev)."""
+        policy = nnx.merge(policy_graphdef, params)
+
+        def body(cr, _):
+            states, carry, prev = cr
+            x = policy.encode(beam.policy_obs(states.obs), tt, tm, gates, prev)
+            carry, out = policy.step(carry, x)
+            a = jnp.clip(out.mean, -1.0, 1.0)
+            return (jax.vmap(env.step)(states, a), carry, a), None
+
+        c0 = (states, policy.init_carry(b), jnp.zeros((b, 7), jnp.float32))
+        (states, carry, prev), _ = jax.lax.scan(body, c0, None, c.rollout_steps)
+        return states, carry, prev
+
+    def propose(params, key, states, tt, tm, carry, prev):
+        one = lambda kk, s, x, m, cr, p: beam.beam_search_env(
+            policy_graphdef, params, kk, env, s, x, m, gates,
+            width=k, horizon=t, samples=c.beam_samples,
+            carry=jax.tree.map(lambda a: a[None], cr), prev_action=p,
+        )  # fmt: skip
+        return jax.vmap(one)(jax.random.split(key, b), states, tt, tm, carry, prev)
+
+    def score(frozen, out, goal):
+        """Rewards [B, K] and their raw terms."""
+        symbols, lengths, mask = q.quantize_runs(
+            jnp.clip(out.actions, -1.0, 1.0), None, c.quant_deadband
+        )
+        flat = lambda a: a.reshape(b * k, -1)
+        toks = summarizer.summarize(
+            sum_graphdef, frozen.sum_params, flat(symbols), flat(lengths), flat(mask), c.summary_len
+        )
+        ids, smask = reward.ensure_eos(*summarizer.summary_mask(toks))
+        emb = reward.embed(phi_graphdef, frozen.phi_params, ids, smask).reshape(b, k, -1)
+        m = out.world.metrics
+        return reward.reward(emb, goal[:, None], m["success"], m["spatial_error_cm"] / 100.0, c)
+
+    def advantages(out, r):
+        """GAE over each candidate's T steps (terminal reward): advantages, returns [B, K, T]."""
+        tm_ = lambda a: jnp.moveaxis(a.reshape(b * k, t), 1, 0)  # [T, B*K]
+        rewards = jnp.zeros((t, b * k)).at[-1].set(r.reshape(-1))
+        dones = jnp.zeros((t, b * k)).at[-1].set(1.0)
+        adv, ret = ppo.compute_gae(
+            rewards, tm_(out.values), dones, jnp.zeros((b * k,)), c.gamma, c.gae_lambda
+        )
+        back = lambda a: jnp.moveaxis(a, 0, 1).reshape(b, k, t)
+        return back(adv), back(ret)
+
+    def loss_fn(params, out, adv, ret, tt, tm, carry, prev):
+        one = lambda o, a, x, m, cr, p: beam.sequence_log_prob(
+            policy_graphdef, params, o, a, x, m, gates, jax.tree.map(lambda v: v[None], cr), p
+        )
+        logp, value, ent = jax.vmap(one)(out.obs, out.actions, tt, tm, carry, prev)
+        terms = ppo.PPOTerms(
+            logp, out.log_probs, ppo.normalize_advantages(adv), value, ret, ent, jnp.ones_like(logp)
+        )
+        return ppo.ppo_loss(terms, c)
+
+    def train_step(ts: TrainState, frozen: Frozen, key: jax.Array):
+        k_reset, k_beam = jax.random.split(key)
+        states = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+        idx = states.info["ep"].index
+        tt, tm, goal = frozen.text_tokens[idx], frozen.text_mask[idx], frozen.goal_emb[idx]
+        states, carry, prev = prefix(ts.params, states, tt, tm)
+        out = jax.lax.stop_gradient(propose(ts.params, k_beam, states, tt, tm, carry, prev))
+        r, r_metrics = score(frozen, out, goal)
+        adv, ret = advantages(out, r)
+
+        def epoch(cr, _):
+            params, opt_state = cr
+            grads, m = jax.grad(loss_fn, has_aux=True)(params, out, adv, ret, tt, tm, carry, prev)
+            updates, opt_state = tx.update(grads, opt_state, params)
+            m = m | {"grad_norm": optax.global_norm(grads)}
+            return (optax.apply_updates(params, updates), opt_state), m
+
+        (params, opt_state), m = jax.lax.scan(epoch, (ts.params, ts.opt_state), None, c.ppo_epochs)
+        metrics = jax.tree.map(lambda v: v[-1], m) | {
+            name: jnp.mean(v) for name, v in r_metrics.items()
+        }
+        metrics["success"] = jnp.mean(out.world.metrics["success"])
+        return TrainState(params, opt_state, ts.step + 1), metrics
+
+    return jax.jit(train_step, donate_argnums=(0,))
+
+
+def init_train_state(params: nnx.State, tx: optax.GradientTransformation) -> TrainState:
+    return TrainState(params, tx.init(params), jnp.zeros((), jnp.int32))
