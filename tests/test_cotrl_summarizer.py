@@ -87,3 +87,21 @@ def test_demo_texts_use_description_for_success_and_motion_otherwise():
 def test_length_buckets_follow_describe_motion_thresholds():
     b = sm.length_bucket(np.array([0, 1, 2, 3, 7, 8, 20]))
     np.testing.assert_array_equal(b, [0, 1, 1, 2, 2, 3, 3])
+
+
+def test_demo_pairs_reads_the_demonstration_format(tmp_path):
+    import json
+
+    scene = (ObjectDesc("red", "cube"), ObjectDesc("blue", "cube"), ObjectDesc("white", "bowl"))
+    spec = TaskSpec("inside", (0, 2))
+    acts = np.zeros((2, 5, 7), np.float32)
+    acts[..., 6] = 1.0
+    acts[1, :, 2] = -1.0  # the failed episode only moves down
+    np.savez(
+        tmp_path / "episodes.npz", actions=acts, valid=np.ones((2, 5)), success=np.array([1.0, 0.0])
+    )
+    meta = {"specs": [spec.to_json()] * 2, "scenes": [[o.__dict__ for o in scene]] * 2}
+    (tmp_path / "meta.json").write_text(json.dumps(meta))
+    runs, texts = sm.demo_pairs(str(tmp_path))
+    assert texts == [language.description(spec, scene), "moved down"]
+    assert runs[0].shape == (2, 5)
