@@ -16,6 +16,7 @@ SCENE = (
     ObjectDesc("green", "mug"),
     ObjectDesc("white", "plate", "large"),
     ObjectDesc("yellow", "bowl", "large"),
+    ObjectDesc("black", "spoon", "small"),
 )
 
 
@@ -43,11 +44,12 @@ def test_make_unknown_obs_mode_names_it():
     ("task", "message"),
     [
         (TaskSpec("juggle", (0, 1)), r"unknown task family 'juggle'"),
-        (TaskSpec("stack", (0, 7)), r"object slot 7 not in scene of 5 objects"),
+        (TaskSpec("stack", (0, 7)), r"object slot 7 not in scene of 6 objects"),
         (TaskSpec("stack", (0, -1)), r"object slot -1 not in scene"),
         (TaskSpec("stack", (0, 0)), r"object slots repeat"),
         (TaskSpec("stack", (0,)), r"stack needs 2 objects, got 1"),
         (TaskSpec("stack", (0, 2)), r"cannot stack on a mug"),
+        (TaskSpec("stack", (5, 1)), r"a spoon overhangs a cube; it lies only on \('plate',\)"),
         (TaskSpec("inside", (0, 3)), r"a plate is not a container"),
         (TaskSpec("stack", (4, 1)), r"a bowl cannot be picked up"),
         (TaskSpec("place_offset", (0, 1), "above", 5.0), r"unknown relation 'above'"),
@@ -145,3 +147,7 @@ def test_object_desc_names_unknown_colour_shape_size():
         ObjectDesc("red", "teapot")
     with pytest.raises(ValueError, match=r"unknown size 'huge'"):
         ObjectDesc("red", "cube", "huge")
+
+
+def test_validate_lets_a_spoon_lie_on_a_plate():
+    spec.validate(TaskSpec("stack", (5, 3)), SCENE)  # no error: the plate holds it flat

@@ -110,6 +110,7 @@ from svm_jax.env.spec import (
     ObjectDesc,
     SpecError,
     TaskSpec,
+    can_stack,
     validate,
 )
 
@@ -968,6 +969,8 @@ def _pair_candidates(
     if family != "push":
         movers = [a for a in movers if scene[a].shape in GRASPABLE_SHAPES]
     pairs = [(a, b) for a in movers for b in ok if b != a and world.usable(b) and base_ok(b)]
+    if family == "stack":
+        pairs = [(a, b) for a, b in pairs if can_stack(scene[a].shape, scene[b].shape)]
     if live_families is not None and family in _CONSTRAINING:
         pairs = [
             p for p in pairs if _live(scene, world.after(TaskSpec(family, p)), ok, live_families)

@@ -54,6 +54,13 @@ GRASPABLE_SHAPES = ("cube", "can", "mug", "spoon", "brick", "bottle", "ball")
 CONTAINER_SHAPES = ("bowl",)
 STACKABLE_BASES = ("cube", "brick", "plate")
 """Shapes with a flat top that another object can be stacked on."""
+LIES_ONLY_ON = {"spoon": ("plate",)}
+"""Long objects overhang a small base and topple: they are stacked on these only."""
+
+
+def can_stack(mover: str, base: str) -> bool:
+    """Whether an object of shape ``mover`` can be stacked on one of shape ``base``."""
+    return base in STACKABLE_BASES and base in LIES_ONLY_ON.get(mover, STACKABLE_BASES)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +155,10 @@ def validate(spec: TaskSpec | ChainSpec, scene: tuple[ObjectDesc, ...]) -> None:
             raise SpecError(f"distance_cm must be in (0, 30], got {spec.distance_cm}")
     if spec.family == "stack" and shapes[1] not in STACKABLE_BASES:
         raise SpecError(f"stack: cannot stack on a {shapes[1]}")
+    if spec.family == "stack" and not can_stack(shapes[0], shapes[1]):
+        raise SpecError(
+            f"stack: a {shapes[0]} overhangs a {shapes[1]}; it lies only on {LIES_ONLY_ON[shapes[0]]}"
+        )
     if spec.family == "inside" and shapes[1] not in CONTAINER_SHAPES:
         raise SpecError(f"inside: a {shapes[1]} is not a container")
 
