@@ -112,7 +112,7 @@ def _plan_atomic(t: TaskSpec, slots: list[int], cat) -> list[tuple[int, int, int
         return prims
     a, b = slots[t.objects[0]], slots[t.objects[1]]
     if f == "place_offset":
-        d = np.array(RELATIONS[t.relation]) * (hw[b] + t.distance_cm / 100.0)
+        d = np.array(RELATIONS[t.relation]) * (hw[b] + hw[a] + t.distance_cm / 100.0)
         return [(PICKPLACE, a, b, np.array([d[0], d[1], hh[a]]))]
     if f == "stack":
         return [(PICKPLACE, a, b, np.array([0.0, 0.0, 2 * hh[b] + hh[a]]))]
@@ -133,7 +133,9 @@ def _task_row(t: TaskSpec, slots: list[int], cat) -> tuple:
     else:
         a, b = slots[t.objects[0]], slots[t.objects[1]]
         if t.family == "place_offset":
-            off[:2] = (np.array(RELATIONS[t.relation]) * (hw[b] + t.distance_cm / 100.0))[:2]
+            off[:2] = (np.array(RELATIONS[t.relation]) * (hw[b] + hw[a] + t.distance_cm / 100.0))[
+                :2
+            ]
     sign = 1.0 if t.order == "ascending" else -1.0
     return fam, a, b, row, off, sign
 

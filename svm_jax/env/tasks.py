@@ -5,9 +5,9 @@ episodes); the current one advances when its predicate holds, so a chain
 reports how many subtasks were completed.
 
 Targets (all documented in BUILD_NOTES.md):
-- place_offset(A, B, rel, d): A's centre at B's centre + dir(rel) * (w_B + d),
-  with w_B B's half width; success: within ``PLACE_TOL`` (xy) and resting on
-  the table.
+- place_offset(A, B, rel, d): A's centre at B's centre + dir(rel) * (w_B + w_A + d),
+  with w the objects' half widths, so d is the gap between their footprints;
+  success: within ``PLACE_TOL`` (xy) and resting on the table.
 - stack(A, B): A's centre above B's, resting on B's top; xy within ``STACK_TOL``.
 - inside(A, bowl): A's centre within the bowl's inner half width (minus 1 cm)
   and below its rim.
