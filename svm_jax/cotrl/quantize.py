@@ -37,21 +37,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from svm_jax.env.language import MOTION_PRIMITIVES
+
 PAD = 0
-PRIMITIVES = (
-    "move-left",
-    "move-right",
-    "move-forward",
-    "move-back",
-    "move-up",
-    "move-down",
-    "rotate-left",
-    "rotate-right",
-    "pick",
-    "place",
-    "stay",
-)
-"""Symbol names of ids 1..11 (id 0 is padding); equal to language.MOTION_PRIMITIVES."""
+PRIMITIVES = MOTION_PRIMITIVES
+"""Symbol names of ids 1..11 (id 0 is padding): the language's motion primitives."""
 VOCAB = ("<pad>",) + PRIMITIVES
 VOCAB_SIZE = len(VOCAB)
 ID = {name: i for i, name in enumerate(VOCAB)}
