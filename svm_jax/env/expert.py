@@ -20,7 +20,7 @@ from brax.envs.base import State
 from svm_jax.env import bank as bank_lib
 from svm_jax.env import tabletop
 
-PAD_HALF = 0.03
+PAD_HALF = 0.02
 """Half height of the finger pads: the grip site may not go lower than this."""
 MIN_GRIP_Z = PAD_HALF + 0.004
 CLEAR_Z = 0.12

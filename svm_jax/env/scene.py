@@ -195,7 +195,8 @@ def _replace_finger_capsules(spec: mujoco.MjSpec, body: mujoco.MjsBody) -> None:
 
     The capsules span x in [-0.016, 0.016], |y| in [0, 0.026], z in [0.028, 0.095]
     of the finger frame; the pad keeps the inner (gripping) face at |y| = 0 and
-    cuts MJX's collision pairs by ~10x.
+    cuts MJX's collision pairs by ~10x. It is 4 cm tall (z 0.042-0.082), like the
+    Panda's fingertip pads: a 6 cm pad held a 2 cm spoon by its lowest edge only.
     """
     sign = 0.0
     for geom in list(body.geoms):
@@ -203,7 +204,7 @@ def _replace_finger_capsules(spec: mujoco.MjSpec, body: mujoco.MjsBody) -> None:
             sign = np.sign(geom.fromto[1])
             spec.delete(geom)
     body.add_geom(
-        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.012, 0.008, 0.03], pos=[0, sign * 0.009, 0.062],
+        type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.012, 0.008, 0.02], pos=[0, sign * 0.009, 0.062],
         contype=1, conaffinity=0, condim=3, friction=[1.5, 0.01, 0.001], group=3,
         mass=0, rgba=[0.5, 0.6, 0.7, 1],
     )  # fmt: skip
