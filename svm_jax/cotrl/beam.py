@@ -152,6 +152,15 @@ def _search(
     return BeamOut(actions, log_probs, values, ents, score, obs, world, carry)
 
 
+def _start(graphdef, params, carry, prev_action, width):
+    """(decoder carry copied to K streams, previous action [K, 7])."""
+    policy = nnx.merge(graphdef, params)
+    carry = policy.init_carry(1) if carry is None else carry
+    carry = _take(carry, jnp.zeros((width,), jnp.int32))
+    prev = jnp.zeros((7,), jnp.float32) if prev_action is None else prev_action
+    return carry, jnp.broadcast_to(prev, (width, 7))
+
+
 def _broadcast(tree: Any, k: int) -> Any:
     return jax.tree.map(lambda a: jnp.broadcast_to(a, (k, *a.shape)), tree)
 
@@ -187,14 +196,11 @@ def beam_search(
     Returns:
       BeamOut with K candidates (best first); world = the fixed observation [K, ...].
     """
-    policy = nnx.merge(graphdef, params)
-    carry = policy.init_carry(1) if carry is None else carry
-    carry = _take(carry, jnp.zeros((width,), jnp.int32))
-    prev = jnp.zeros((7,), jnp.float32) if prev_action is None else prev_action
+    carry, prev = _start(graphdef, params, carry, prev_action, width)
     world = _broadcast(policy_obs(obs), width)
     return _search(
         graphdef, params, key, world, lambda w: w, lambda w, a: w, text_tokens, text_mask,
-        gates, width, horizon, samples, carry, jnp.broadcast_to(prev, (width, 7)), include_mean,
+        gates, width, horizon, samples, carry, prev, include_mean,
     )  # fmt: skip
 
 
@@ -221,16 +227,13 @@ def beam_search_env(
     brax State (no batch axis), copied K times. Other arguments as ``beam_search``.
     BeamOut.world holds the K final env States (metrics: success, spatial_error_cm).
     """
-    policy = nnx.merge(graphdef, params)
-    carry = policy.init_carry(1) if carry is None else carry
-    carry = _take(carry, jnp.zeros((width,), jnp.int32))
-    prev = jnp.zeros((7,), jnp.float32) if prev_action is None else prev_action
+    carry, prev = _start(graphdef, params, carry, prev_action, width)
     world = _broadcast(env_state, width)
     observe = lambda w: policy_obs(w.obs)
     advance = jax.vmap(env.step)
     return _search(
         graphdef, params, key, world, observe, advance, text_tokens, text_mask,
-        gates, width, horizon, samples, carry, jnp.broadcast_to(prev, (width, 7)), include_mean,
+        gates, width, horizon, samples, carry, prev, include_mean,
     )  # fmt: skip
 
 
