@@ -40,3 +40,12 @@ def reset_state(env_fns):
     import jax
 
     return env_fns[0](jax.random.key(0))
+
+
+@pytest.fixture
+def full_precision_matmuls():
+    """Exact-agreement checks need float32 matmuls (GPUs default to TF32)."""
+    import jax
+
+    with jax.default_matmul_precision("highest"):
+        yield

@@ -22,10 +22,7 @@ CFG = replace(
 K, T, S = 3, 4, 4
 
 
-@pytest.fixture(autouse=True)
-def _full_precision_matmuls():
-    with jax.default_matmul_precision("highest"):
-        yield
+pytestmark = pytest.mark.usefixtures("full_precision_matmuls")
 
 
 @functools.cache

@@ -13,20 +13,12 @@ from svm_jax.models.mamba import (
     selective_scan,
     selective_scan_chunked,
 )
-from svm_jax.models.testing import fast_rngs
+from svm_jax.models.testing import fast_rngs, normal
 
 D_MODEL, T = 16, 12
 
 
-@pytest.fixture(autouse=True)
-def _full_precision_matmuls():
-    """Exact-agreement checks need float32 matmuls (GPUs default to TF32)."""
-    with jax.default_matmul_precision("highest"):
-        yield
-
-
-def _normal(seed, shape):
-    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
+pytestmark = pytest.mark.usefixtures("full_precision_matmuls")
 
 
 def reference_scan(u, delta, A, B, C, D):
@@ -46,12 +38,12 @@ def reference_scan(u, delta, A, B, C, D):
 
 def _scan_inputs(length):
     b, d, n = 2, 8, 16
-    u = _normal(10, (b, length, d))
-    delta = jnp.log1p(jnp.exp(_normal(11, (b, length, d)) - 1.0))  # softplus: positive
-    A = -jnp.exp(0.5 * _normal(12, (d, n)))
-    B = _normal(13, (b, length, n))
-    C = _normal(14, (b, length, n))
-    D = _normal(15, (d,))
+    u = normal(10, (b, length, d))
+    delta = jnp.log1p(jnp.exp(normal(11, (b, length, d)) - 1.0))  # softplus: positive
+    A = -jnp.exp(0.5 * normal(12, (d, n)))
+    B = normal(13, (b, length, n))
+    C = normal(14, (b, length, n))
+    D = normal(15, (d,))
     return u, delta, A, B, C, D
 
 
@@ -72,7 +64,7 @@ def test_chunked_scan_matches_float64_recurrence():
 
 
 def test_chunked_decoder_matches_unchunked():
-    x = _normal(5, (2, T, D_MODEL))
+    x = normal(5, (2, T, D_MODEL))
     whole = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
     chunked = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, 5, rngs=fast_rngs(0))
     np.testing.assert_allclose(jax.jit(chunked)(x), jax.jit(whole)(x), rtol=1e-4, atol=1e-5)
@@ -98,21 +90,21 @@ def _run_steps(module, x):
 
 def test_mamba_block_step_matches_parallel():
     block = MambaBlock(D_MODEL, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
-    x = _normal(1, (2, T, D_MODEL))
+    x = normal(1, (2, T, D_MODEL))
     np.testing.assert_allclose(_run_steps(block, x), jax.jit(block)(x), rtol=1e-4, atol=1e-5)
 
 
 def test_mamba_decoder_step_matches_parallel():
     dec = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
-    x = _normal(2, (2, T, D_MODEL))
+    x = normal(2, (2, T, D_MODEL))
     np.testing.assert_allclose(_run_steps(dec, x), jax.jit(dec)(x), rtol=1e-4, atol=1e-5)
 
 
 def test_mamba_decoder_is_causal():
     dec = MambaDecoder(D_MODEL, 2, 16, 4, 2, 2, 1e-3, 0.1, rngs=fast_rngs(0))
-    x = _normal(3, (2, T, D_MODEL))
+    x = normal(3, (2, T, D_MODEL))
     t = 5
-    x2 = x.at[:, t + 1 :].add(_normal(4, (2, T - t - 1, D_MODEL)))
+    x2 = x.at[:, t + 1 :].add(normal(4, (2, T - t - 1, D_MODEL)))
     f = jax.jit(dec)
     y, y2 = f(x), f(x2)
     np.testing.assert_array_equal(y[:, : t + 1], y2[:, : t + 1])

@@ -11,7 +11,7 @@ from flax import nnx
 
 from svm_jax.config import get_preset, replace
 from svm_jax.models import Gates, build, entropy, gaussian_log_prob
-from svm_jax.models.testing import FakeObs, fast_rngs, random_obs, random_text
+from svm_jax.models.testing import FakeObs, fast_rngs, normal, random_obs, random_text
 
 # The tiny preset, slimmed (1 ViT block, 1 basic block per ResNet stage) to keep
 # XLA:CPU compile times of the whole set within budget; every code path is kept.
@@ -20,11 +20,7 @@ CFG = replace(_TINY, model=replace(_TINY.model, vit_depth=1, resnet_blocks=(1, 1
 B, T = 2, 4
 
 
-@pytest.fixture(autouse=True)
-def _full_precision_matmuls():
-    """Exact-agreement checks need float32 matmuls (GPUs default to TF32)."""
-    with jax.default_matmul_precision("highest"):
-        yield
+pytestmark = pytest.mark.usefixtures("full_precision_matmuls")
 
 
 @functools.cache
@@ -48,17 +44,13 @@ def _encode_fn():
 def inputs():
     obs = random_obs(0, CFG, (B,), n_present=CFG.env.max_objects - 2)
     tokens, mask = random_text(1, CFG, B)
-    return obs, tokens, mask, _normal(2, (B, 7))
+    return obs, tokens, mask, normal(2, (B, 7))
 
 
 def _encode(inputs, gates, **changes):
     obs, tokens, mask, prev = inputs
     obs = obs._replace(**changes)
     return np.asarray(_encode_fn()(_split("mamba")[1], obs, tokens, mask, gates, prev))
-
-
-def _normal(seed, shape):
-    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
 
 
 def _other(obs, seed):
@@ -147,13 +139,13 @@ def test_gate_variants_run_under_one_vmap(inputs):
 def _sequence_inputs():
     obs = random_obs(5, CFG, (B, T), n_present=3)
     tokens, mask = random_text(6, CFG, B)
-    return obs, tokens, mask, _normal(7, (B, T, 7))
+    return obs, tokens, mask, normal(7, (B, T, 7))
 
 
 @pytest.mark.parametrize("decoder", ["mamba", "transformer"])
 def test_policy_step_matches_forward_sequence(decoder):
     graphdef, state = _split(decoder)
-    x = _normal(8, (B, T, CFG.model.d_model))
+    x = normal(8, (B, T, CFG.model.d_model))
 
     @jax.jit
     def both(state, x):
@@ -175,7 +167,7 @@ def test_policy_step_matches_forward_sequence(decoder):
 def test_gradients_are_finite_and_encode_sequence_matches_encode():
     obs, tokens, mask, prev = _sequence_inputs()
     graphdef, state = _split("mamba")
-    actions = _normal(9, (B, T, 7))
+    actions = normal(9, (B, T, 7))
     gates = Gates.make(use_geometry=0.0)
 
     def loss(state):

@@ -62,3 +62,8 @@ def random_text(seed: int, cfg: Config, batch: int, length: int = 8) -> tuple[ja
     tokens = jnp.asarray(rng.normal(size=(batch, length, cfg.text.d_model)), jnp.float32)
     valid = (np.arange(length) < length - length // 4).astype(np.float32)
     return tokens, jnp.asarray(np.broadcast_to(valid, (batch, length)))
+
+
+def normal(seed: int, shape: tuple[int, ...]) -> jax.Array:
+    """Standard-normal float32 test data from a numpy seed."""
+    return jnp.asarray(np.random.default_rng(seed).normal(size=shape), jnp.float32)
