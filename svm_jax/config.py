@@ -5,7 +5,12 @@ that may be vmapped (ablation gates, noise levels) are arrays at run time and
 live in NamedTuples next to the code that uses them.
 
 Each section is owned by one package: ``EnvConfig`` by ``svm_jax.env``,
-``TextConfig`` by ``svm_jax.text``, ``ModelConfig`` by ``svm_jax.models``.
+``TextConfig`` by ``svm_jax.text``, ``ModelConfig`` by ``svm_jax.models``,
+``CotrlConfig`` by ``svm_jax.cotrl``, ``TrainConfig`` by ``svm_jax.train``.
+
+``apply_overrides(cfg, ["model.decoder=transformer", ...])`` is the command
+line's way in: each value is parsed to the field's type, and a bad path or
+value raises ``ConfigError`` naming the field.
 """
 
 from __future__ import annotations
@@ -254,6 +259,45 @@ class CotrlConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The phases of ``python -m svm_jax.train`` (owned by ``svm_jax.train``).
+
+    Defaults are the ``tiny`` preset, sized to run end to end on 2 CPU cores.
+    """
+
+    demo_episodes: int = 48
+    """Expert episodes generated on the seen split (failed ones are kept, not trained on)."""
+    demo_batch: int = 16
+    """Worlds per batched expert rollout."""
+    phi_specs: int = 2048
+    """Random task specs whose texts train phi (contrastive groups)."""
+    phi_steps: int = 300
+    phi_groups: int = 64
+    """Groups (positives of one spec) per phi batch."""
+    sum_steps: int = 300
+    sum_batch: int = 32
+    bc_steps: int = 600
+    """Supervised pretraining steps (eq. 6, teacher forcing)."""
+    bc_batch: int = 8
+    bc_window: int = 0
+    """Control steps per training window (0 = the whole episode: the decoder sees it from t = 0)."""
+    bc_lr: float = 1e-3
+    bc_nll_weight: float = 0.1
+    """Weight of the Gaussian NLL that fits log-std (mean detached; 0 = MSE only)."""
+    cotrl_steps: int = 20
+    """CoT-RL train steps (0 skips the phase)."""
+    eval_episodes: int = 32
+    """Episodes per split in the run's final evaluation."""
+    eval_batch: int = 16
+    ckpt_every: int = 100
+    """Checkpoint interval in steps of the current phase (resume loses at most this many)."""
+    log_every: int = 10
+    """Metric rows are written every this many steps."""
+    gif_episodes: int = 2
+    """Evaluation episodes rendered into the run's GIF (0 = none)."""
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "tiny"
     seed: int = 0
@@ -261,6 +305,7 @@ class Config:
     text: TextConfig = TextConfig()
     model: ModelConfig = ModelConfig()
     cotrl: CotrlConfig = CotrlConfig()
+    train: TrainConfig = TrainConfig()
 
 
 PRESETS: dict[str, Config] = {
@@ -301,6 +346,23 @@ PRESETS: dict[str, Config] = {
             sum_t5_d_kv=64,
             sum_t5_d_ff=2048,
         ),
+        train=TrainConfig(
+            demo_episodes=2048,
+            demo_batch=256,
+            phi_specs=20000,
+            phi_steps=5000,
+            phi_groups=256,
+            sum_steps=5000,
+            sum_batch=128,
+            bc_steps=20000,
+            bc_batch=32,
+            bc_lr=3e-4,
+            cotrl_steps=2000,
+            eval_episodes=256,
+            eval_batch=128,
+            ckpt_every=500,
+            log_every=50,
+        ),  # fmt: skip
     ),
 }
 
@@ -315,3 +377,143 @@ def get_preset(name: str) -> Config:
 def replace(cfg: Any, **changes: Any) -> Any:
     """dataclasses.replace, re-exported for brevity."""
     return dataclasses.replace(cfg, **changes)
+
+
+class ConfigError(ValueError):
+    """A config path or value that cannot be used; the message names the field."""
+
+
+def _fields(cls: Any) -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(cls)}
+
+
+def _parse(path: str, kind: Any, text: str) -> Any:
+    if kind is bool:
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{path}: expected a boolean (true/false), got {text!r}")
+    if kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            raise ConfigError(f"{path}: expected {kind.__name__}, got {text!r}") from None
+    if kind is str:
+        return text
+    try:  # tuple[int, ...]
+        return tuple(int(v) for v in text.strip("()[] ").split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{path}: expected comma-separated integers, got {text!r}") from None
+
+
+def field_type(path: str) -> Any:
+    """The annotation of a dotted config path ("model.decoder" -> str)."""
+    cls: Any = Config
+    parts = path.split(".")
+    for i, part in enumerate(parts):
+        fields = _fields(cls)
+        if part not in fields:
+            where = ".".join(parts[:i]) or "the config"
+            raise ConfigError(f"{path}: {where} has no field {part!r}; fields: {sorted(fields)}")
+        kind = fields[part].type
+        kind = eval(kind, globals()) if isinstance(kind, str) else kind  # noqa: S307 (annotations)
+        if i < len(parts) - 1:
+            if not dataclasses.is_dataclass(kind):
+                raise ConfigError(f"{path}: {'.'.join(parts[: i + 1])} is not a section")
+            cls = kind
+    return kind
+
+
+def set_path(cfg: Any, path: str, value: Any) -> Any:
+    """cfg with the dotted ``path`` set to ``value`` (already parsed)."""
+    head, _, rest = path.partition(".")
+    if not rest:
+        return dataclasses.replace(cfg, **{head: value})
+    return dataclasses.replace(cfg, **{head: set_path(getattr(cfg, head), rest, value)})
+
+
+def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
+    """Apply "section.field=value" strings in order; ConfigError names a bad one."""
+    for item in overrides:
+        path, eq, text = item.partition("=")
+        if not eq:
+            raise ConfigError(f"override {item!r}: expected section.field=value")
+        kind = field_type(path.strip())
+        if dataclasses.is_dataclass(kind):
+            raise ConfigError(f"{path}: is a section; set one of its fields")
+        cfg = set_path(cfg, path.strip(), _parse(path.strip(), kind, text))
+    check(cfg)
+    return cfg
+
+
+_CHOICES = {
+    "env.distractors": ("none", "medium", "high"),
+    "env.paraphrase": ("canonical", "train", "heldout"),
+    "env.obs_mode": ("full", "state"),
+    "text.encoder": ("t5", "clip"),
+    "text.feed_forward": ("relu", "gated-gelu"),
+    "model.decoder": ("mamba", "transformer"),
+}
+
+
+def check(cfg: Config) -> None:
+    """Values that would only fail deep inside a compile fail here, naming the field."""
+    for path, choices in _CHOICES.items():
+        section, name = path.split(".")
+        value = getattr(getattr(cfg, section), name)
+        if value not in choices:
+            raise ConfigError(f"{path}: {value!r} is not one of {list(choices)}")
+    m = cfg.model
+    if cfg.env.image_size % m.vit_patch:
+        raise ConfigError(
+            f"model.vit_patch: {m.vit_patch} does not divide env.image_size {cfg.env.image_size}"
+        )
+    positive = [
+        "env.image_size", "env.episode_steps", "model.d_model", "model.decoder_layers",
+        "cotrl.beam_width", "cotrl.beam_horizon", "cotrl.num_envs", "train.demo_episodes",
+        "train.demo_batch", "train.bc_batch", "train.eval_episodes", "train.eval_batch",
+        "train.ckpt_every", "train.log_every",
+    ]  # fmt: skip
+    for path in positive:
+        section, name = path.split(".")
+        if getattr(getattr(cfg, section), name) <= 0:
+            raise ConfigError(
+                f"{path}: must be positive, got {getattr(getattr(cfg, section), name)}"
+            )
+    if cfg.cotrl.beam_samples < cfg.cotrl.beam_width:
+        raise ConfigError(
+            f"cotrl.beam_samples: {cfg.cotrl.beam_samples} < cotrl.beam_width {cfg.cotrl.beam_width}"
+        )
+    if not 0.0 <= cfg.env.depth_noise <= 1.0:
+        raise ConfigError(f"env.depth_noise: {cfg.env.depth_noise} is not in [0, 1]")
+
+
+def to_dict(cfg: Config) -> dict[str, Any]:
+    """JSON-ready nested dict (tuples become lists)."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(d: dict[str, Any]) -> Config:
+    """The inverse of ``to_dict``; unknown keys raise ConfigError naming them."""
+    out = Config()
+    for section, values in d.items():
+        if not isinstance(values, dict):
+            out = set_path(out, section, _coerce(section, values))
+            continue
+        for name, v in values.items():
+            path = f"{section}.{name}"
+            out = set_path(out, path, _coerce(path, v))
+    return out
+
+
+def _coerce(path: str, v: Any) -> Any:
+    kind = field_type(path)
+    if isinstance(v, list | tuple):
+        return tuple(int(x) for x in v)
+    if kind is float and isinstance(v, int):
+        return float(v)
+    if not isinstance(v, kind):
+        raise ConfigError(f"{path}: expected {kind.__name__}, got {v!r}")
+    return v
