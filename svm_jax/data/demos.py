@@ -25,6 +25,7 @@ import json
 import os
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -66,17 +67,29 @@ def generate(
     steps: int,
     record_obs: bool = True,
     progress: bool = True,
+    done_chunks: list[dict[str, np.ndarray]] | None = None,
+    on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
+    actor: tuple[rollout.ActFn, Any] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Roll the expert out on ``episodes`` bank draws; numpy arrays as on disk."""  # fmt: skip
-    act, carry0 = expert_actor(env)
+    """Roll the expert (or ``actor``) out on ``episodes`` bank draws; numpy arrays as on disk.
+
+    Chunk i of ``batch`` worlds uses the key fold_in(PRNGKey(seed), i), so chunks
+    are independent: ``done_chunks`` (saved by an earlier, interrupted call through
+    ``on_chunk(i, arrays)``) are kept and generation goes on after them.
+    """
+    act, carry0 = actor or expert_actor(env)
     run = jax.jit(rollout.make_rollout(env, act, steps, record_obs))
+    done_chunks = list(done_chunks or [])
     chunks: dict[str, list[np.ndarray]] = defaultdict(list)
-    key = jax.random.PRNGKey(seed)
+    for c in done_chunks:
+        for name, v in c.items():
+            chunks[name].append(v)
     t0 = time.time()
-    for start in range(0, episodes, batch):
-        key, k = jax.random.split(key)
+    n_chunks = -(-episodes // batch)
+    for i in range(len(done_chunks), n_chunks):
+        k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
         final, traj = run(jax.random.split(k, batch), carry0)
-        n = min(batch, episodes - start)
+        n = min(batch, episodes - i * batch)
         ep = final.info["ep"]
         out = {
             "actions": traj.action, "valid": traj.valid, "tokens": ep.tokens,
@@ -88,10 +101,13 @@ def generate(
             out |= {f: getattr(obs, f) for f in OBS_FIELDS}
             out["rgb"] = jnp.round(obs.rgb * 255).astype(jnp.uint8)
             out["depth"] = obs.depth.astype(jnp.float16)
-        for name, v in out.items():
-            chunks[name].append(np.asarray(v)[:n])
+        chunk = {name: np.asarray(v)[:n] for name, v in out.items()}
+        for name, v in chunk.items():
+            chunks[name].append(v)
+        if on_chunk is not None:
+            on_chunk(i, chunk)
         if progress:
-            done = min(start + batch, episodes)
+            done = min((i + 1) * batch, episodes)
             rate = np.concatenate(chunks["success"]).mean()
             print(
                 f"  {done}/{episodes} episodes, {time.time() - t0:.0f}s, success {rate:.2f}",
@@ -131,29 +147,40 @@ def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     return data, json.loads((p / "meta.json").read_text())
 
 
-def batches(
-    data: dict[str, np.ndarray], batch: int, window: int, seed: int, successful_only: bool = True
-):
-    """Endless shuffled training batches of ``window``-step windows.
+def batch_at(
+    data: dict[str, np.ndarray], step: int, batch: int, window: int, seed: int
+) -> dict[str, np.ndarray]:
+    """The training batch of ``step``: a pure function of (seed, step), so a resumed
+    run draws exactly the batches an uninterrupted one would.
 
-    Yields dicts of arrays [batch, window, ...] (per-episode fields broadcast to
-    [batch, ...]) plus ``valid`` [batch, window]; windows start inside valid steps.
+    Episodes are drawn among the successful ones; a window of ``window`` steps
+    (0 = the whole episode) starts inside the episode's valid steps. Returns
+    per-step fields [batch, window, ...], per-episode fields [batch, ...] and
+    ``episode`` [batch] (the row of ``data`` each window comes from).
     """
-    rng = np.random.default_rng(seed)
-    ok = data["success"] > 0 if successful_only else np.ones(len(data["success"]), bool)
-    eps = np.flatnonzero(ok)
+    rng = np.random.default_rng([seed, step])
+    eps = np.flatnonzero(data["success"] > 0)
     if len(eps) == 0:
         raise ValueError("demonstrations: no successful episode to train on")
+    t_all = data["valid"].shape[1]
+    window = window or t_all
+    e = rng.choice(eps, size=batch)
     lengths = data["valid"].sum(1).astype(int)
-    per_step = [k for k in data if data[k].ndim >= 2 and data[k].shape[1] == data["valid"].shape[1]]
+    starts = np.array([rng.integers(0, max(lengths[i] - window, 0) + 1) for i in e])
+    t = np.minimum(starts[:, None] + np.arange(window)[None], t_all - 1)
+    per_step = [k for k in data if data[k].ndim >= 2 and data[k].shape[1] == t_all]
+    out = {k: data[k][e[:, None], t] for k in per_step}
+    out |= {k: data[k][e] for k in data if k not in per_step}
+    out["episode"] = e
+    return out
+
+
+def batches(data: dict[str, np.ndarray], batch: int, window: int, seed: int, start: int = 0):
+    """Endless ``batch_at`` batches from step ``start`` on."""
+    step = start
     while True:
-        e = rng.choice(eps, size=batch)
-        starts = np.array([rng.integers(0, max(lengths[i] - window, 0) + 1) for i in e])
-        t = starts[:, None] + np.arange(window)[None]
-        t = np.minimum(t, data["valid"].shape[1] - 1)
-        out = {k: data[k][e[:, None], t] for k in per_step}
-        out |= {k: data[k][e] for k in data if k not in per_step}
-        yield out
+        yield batch_at(data, step, batch, window, seed)
+        step += 1
 
 
 def report(data: dict[str, np.ndarray], families: list[str]) -> list[dict]:
