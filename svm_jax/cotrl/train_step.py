@@ -70,7 +70,15 @@ def frozen_tables(
     return tokens, mask.astype(jnp.float32), goal
 
 
-def make_train_step(
+def make_train_step(*args, **kwargs):
+    """A jitted ``train_step(ts, frozen, key) -> (ts, metrics)``; the config is static.
+
+    Arguments as ``make_steps``.
+    """
+    return make_steps(*args, **kwargs)[0]
+
+
+def make_steps(
     cfg: Config,
     env: Any,
     policy_graphdef: nnx.GraphDef,
@@ -78,7 +86,12 @@ def make_train_step(
     phi_graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
 ):
-    """A jitted ``train_step(ts, frozen, key) -> (ts, metrics)``; the config is static."""
+    """(jit(train_step), jit(score_step)).
+
+    ``train_step(ts, frozen, key) -> (ts, metrics)``: the whole CoT-RL update.
+    ``score_step(params, frozen, key) -> metrics``: its rollout, beam search and
+    reward only (no update), for measuring a policy's mean CLIPScore on fixed keys.
+    """
     c = cfg.cotrl
     b, k, t = c.num_envs, c.beam_width, c.beam_horizon
     gates = Gates.make()
@@ -141,14 +154,25 @@ def make_train_step(
         )
         return ppo.ppo_loss(terms, c)
 
-    def train_step(ts: TrainState, frozen: Frozen, key: jax.Array):
+    def candidates(params, frozen: Frozen, key: jax.Array):
+        """Reset B worlds, run the prefix, propose K candidates each and score them."""
         k_reset, k_beam = jax.random.split(key)
         states = jax.vmap(env.reset)(jax.random.split(k_reset, b))
         idx = states.info["ep"].index
         tt, tm, goal = frozen.text_tokens[idx], frozen.text_mask[idx], frozen.goal_emb[idx]
-        states, carry, prev = prefix(ts.params, states, tt, tm)
-        out = jax.lax.stop_gradient(propose(ts.params, k_beam, states, tt, tm, carry, prev))
+        states, carry, prev = prefix(params, states, tt, tm)
+        out = jax.lax.stop_gradient(propose(params, k_beam, states, tt, tm, carry, prev))
         r, r_metrics = score(frozen, out, goal)
+        return out, r, r_metrics, (tt, tm, carry, prev)
+
+    def score_step(params, frozen: Frozen, key: jax.Array) -> dict[str, jax.Array]:
+        """The step's reward metrics without the update (same keys -> same worlds)."""
+        out, _, r_metrics, _ = candidates(params, frozen, key)
+        m = {name: jnp.mean(v) for name, v in r_metrics.items()}
+        return m | {"success": jnp.mean(out.world.metrics["success"])}
+
+    def train_step(ts: TrainState, frozen: Frozen, key: jax.Array):
+        out, r, r_metrics, (tt, tm, carry, prev) = candidates(ts.params, frozen, key)
         adv, ret = advantages(out, r)
 
         def epoch(cr, _):
@@ -165,7 +189,7 @@ def make_train_step(
         metrics["success"] = jnp.mean(out.world.metrics["success"])
         return TrainState(params, opt_state, ts.step + 1), metrics
 
-    return jax.jit(train_step, donate_argnums=(0,))
+    return jax.jit(train_step, donate_argnums=(0,)), jax.jit(score_step)
 
 
 def init_train_state(params: nnx.State, tx: optax.GradientTransformation) -> TrainState:

@@ -1,0 +1,95 @@
+"""Actors for closed-loop control: the trained policy, the scripted expert, a random one.
+
+Each actor is an ``svm_jax.env.rollout.ActFn`` for ONE environment
+(``act(env_state, carry, key) -> (action [7], carry)``) plus its initial carry,
+so ``rollout.make_rollout`` vmaps it over worlds and scans it over time.
+
+The policy reads the instruction through a table of frozen text-encoder outputs
+(``Instructions``: tokens [N, L, d_text], mask [N, L]) indexed by the episode's
+task-bank index, computed once per bank on the host: the frozen encoder runs
+once per instruction, not once per control step.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from svm_jax.cotrl import beam
+from svm_jax.data.demos import expert_actor  # noqa: F401 (the upper reference row)
+from svm_jax.env import rollout
+from svm_jax.models.fusion import Gates
+
+
+class TextStack(NamedTuple):
+    """The frozen text side of a run: tokenizer, instruction encoder T, reward encoder phi."""
+
+    tok: Any
+    enc_graphdef: nnx.GraphDef
+    enc_params: nnx.State
+    phi_graphdef: nnx.GraphDef
+    phi_params: nnx.State
+
+
+class Instructions(NamedTuple):
+    """Per task-bank entry: encoder tokens [N, L, d_text], mask [N, L], phi(T_goal) [N, d_proj]."""
+
+    tokens: jax.Array
+    mask: jax.Array
+    goal: jax.Array
+
+
+def instruction_table(text: TextStack, instructions: list[str], max_len: int) -> Instructions:
+    """Encode a bank's instruction texts once (host side, jitted encoders)."""
+    from svm_jax.cotrl.train_step import frozen_tables
+
+    return Instructions(
+        *frozen_tables(
+            text.enc_graphdef, text.enc_params, text.phi_graphdef, text.phi_params,
+            text.tok, instructions, max_len,
+        )
+    )  # fmt: skip
+
+
+def policy_actor(
+    graphdef: nnx.GraphDef,
+    params: nnx.State,
+    table: Instructions,
+    gates: Gates | None = None,
+    stochastic: bool = False,
+) -> tuple[rollout.ActFn, Any]:
+    """The policy in its recurrent mode (Mamba state / KV cache carried, O(1) per step).
+
+    Deterministic actors take the Gaussian mean; ``stochastic`` samples N(mean, std).
+    The carry is (decoder carry [1, ...], previous action [7]).
+    """
+    gates = Gates.make() if gates is None else gates
+
+    def act(state, carry, key):
+        dec, prev = carry
+        policy = nnx.merge(graphdef, params)
+        i = state.info["ep"].index
+        obs = jax.tree.map(lambda a: a[None], beam.policy_obs(state.obs))
+        x = policy.encode(obs, table.tokens[i][None], table.mask[i][None], gates, prev[None])
+        dec, out = policy.step(dec, x)
+        a = out.mean[0]
+        if stochastic:
+            a = a + jnp.exp(out.log_std[0]) * jax.random.normal(key, a.shape, a.dtype)
+        a = jnp.clip(a, -1.0, 1.0)
+        return a, (dec, a)
+
+    carry0 = (nnx.merge(graphdef, params).init_carry(1), jnp.zeros((7,), jnp.float32))
+    return act, carry0
+
+
+def random_actor() -> tuple[rollout.ActFn, Any]:
+    """Uniform actions in [-1, 1]^7: the lower reference row of the tables."""
+
+    def act(state, carry, key):
+        del state
+        return jax.random.uniform(key, (7,), jnp.float32, -1.0, 1.0), carry
+
+    return act, jnp.zeros(())

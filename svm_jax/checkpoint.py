@@ -1,0 +1,78 @@
+"""Orbax checkpoints of a run phase: ``latest`` (for --resume) and ``best``.
+
+A phase directory holds ``latest/<step>/`` and ``best/<step>/`` (orbax
+CheckpointManager layouts, one step kept each). Every checkpoint carries the
+pytree (parameters, optimizer state, step, key) and a JSON dict (metrics, the
+phase's host-side counters). Saves are synchronous and atomic (orbax writes a
+temporary directory and renames it), so a killed run keeps its last checkpoint.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing or does not fit the tree it restores into."""
+
+
+def _manager(path: Path) -> ocp.CheckpointManager:
+    opts = ocp.CheckpointManagerOptions(max_to_keep=1, enable_async_checkpointing=False)
+    return ocp.CheckpointManager(path.absolute(), options=opts)
+
+
+class PhaseCheckpoints:
+    """``save(step, tree, meta, score=None)``; ``restore(target, which) -> (tree, meta)``."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+        self.latest = _manager(self.root / "latest")
+        self.best = _manager(self.root / "best")
+        self._best_score = self._read_best_score()
+
+    def _read_best_score(self) -> float | None:
+        step = self.best.latest_step()
+        if step is None:
+            return None
+        meta = self.best.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+        return meta.get("score")
+
+    def save(self, step: int, tree: Any, meta: dict, score: float | None = None) -> bool:
+        """Save as latest; also as best when ``score`` (lower is better) improves. Returns that."""
+        tree = jax.device_get(tree)
+        args = lambda m: ocp.args.Composite(
+            state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(m)
+        )
+        self.latest.save(step, args=args(meta), force=True)
+        improved = score is not None and (self._best_score is None or score < self._best_score)
+        if improved:
+            self.best.save(step, args=args(meta | {"score": score}), force=True)
+            self._best_score = score
+        return improved
+
+    def latest_step(self) -> int | None:
+        return self.latest.latest_step()
+
+    def restore(self, target: Any, which: str = "latest") -> tuple[Any, dict]:
+        """The saved tree (shaped like ``target``) and its JSON dict."""
+        mgr = {"latest": self.latest, "best": self.best}[which]
+        step = mgr.latest_step()
+        if step is None:
+            raise CheckpointError(f"no {which} checkpoint under {self.root}")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+        try:
+            out = mgr.restore(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+                ),
+            )
+        except (ValueError, KeyError, TypeError) as e:
+            raise CheckpointError(
+                f"checkpoint {self.root / which / str(step)} does not match the config's model: {e}"
+            ) from e
+        return out.state, out.meta

@@ -1,0 +1,95 @@
+"""Supervised pretraining on demonstrations (paper eq. 6): MSE with teacher forcing.
+
+The policy sees the demonstration's observations and, as its previous-action
+input, the expert's previous action (teacher forcing); the decoder runs in its
+parallel form (associative scan / full attention) over the window. The loss is
+
+    L = mean_valid ||mu_theta(o_<=t, a_<t) - a_t||^2  +  w_nll * NLL(a_t; sg(mu), sigma_theta)
+
+The second term (its mean detached, so it does not change eq. 6's fit) sets the
+policy's log-std to the spread of its errors, which beam search samples from.
+Windows start at t = 0 when ``bc_window`` is 0 (the default): the recurrent
+state at control time then has the history it was trained with.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from svm_jax.config import Config
+from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
+from svm_jax.models.fusion import Gates
+from svm_jax.models.policy import gaussian_log_prob
+
+
+class BCBatch(NamedTuple):
+    """obs: PolicyObs [B, T, ...]; actions [B, T, 7]; valid [B, T]; text tokens [B, L, d], mask [B, L]."""
+
+    obs: PolicyObs
+    actions: jax.Array
+    valid: jax.Array
+    text_tokens: jax.Array
+    text_mask: jax.Array
+
+
+def to_batch(host: dict[str, np.ndarray], text_tokens: jax.Array, text_mask: jax.Array) -> BCBatch:
+    """A ``svm_jax.data.demos.batches`` dict -> BCBatch (rgb uint8 -> [0, 1], depth -> float32).
+
+    ``text_tokens`` / ``text_mask`` are the tables over the demonstration's episodes,
+    indexed by ``host["episode"]``.
+    """
+    f = {k: host[k] for k in POLICY_OBS}
+    f["rgb"] = host["rgb"].astype(np.float32) / 255.0
+    f["depth"] = host["depth"].astype(np.float32)
+    obs = PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
+    e = jnp.asarray(host["episode"])
+    return BCBatch(
+        obs, jnp.asarray(host["actions"], jnp.float32), jnp.asarray(host["valid"], jnp.float32),
+        text_tokens[e], text_mask[e],
+    )  # fmt: skip
+
+
+def bc_loss(
+    graphdef: nnx.GraphDef, params: nnx.State, batch: BCBatch, gates: Gates, nll_weight: float
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Eq. 6 (+ the log-std term) over valid steps; metrics mse, nll, loss."""
+    policy = nnx.merge(graphdef, params)
+    a = batch.actions
+    prev = jnp.concatenate([jnp.zeros_like(a[:, :1]), a[:, :-1]], axis=1)
+    x = policy.encode_sequence(batch.obs, batch.text_tokens, batch.text_mask, gates, prev)
+    out = policy.forward_sequence(x)
+    v = batch.valid
+    n = jnp.maximum(v.sum(), 1.0)
+    mse = jnp.sum(v[..., None] * (out.mean - a) ** 2) / (n * a.shape[-1])
+    nll = -jnp.sum(v * gaussian_log_prob(jax.lax.stop_gradient(out.mean), out.log_std, a))
+    nll = nll / (n * a.shape[-1])
+    loss = mse + nll_weight * nll
+    return loss, {"loss": loss, "mse": mse, "nll": nll}
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+    """AdamW at train.bc_lr with global-norm clipping (cotrl.max_grad_norm)."""
+    return optax.chain(
+        optax.clip_by_global_norm(cfg.cotrl.max_grad_norm),
+        optax.adamw(cfg.train.bc_lr, weight_decay=cfg.cotrl.weight_decay),
+    )
+
+
+def make_bc_step(cfg: Config, graphdef: nnx.GraphDef, tx: optax.GradientTransformation):
+    """jit(step(params, opt_state, batch) -> (params, opt_state, metrics)); donates the state."""
+    gates = Gates.make()
+    w = cfg.train.bc_nll_weight
+
+    def step(params: nnx.State, opt_state: Any, batch: BCBatch):
+        grads, m = jax.grad(lambda p: bc_loss(graphdef, p, batch, gates, w), has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        m = m | {"grad_norm": optax.global_norm(grads)}
+        return optax.apply_updates(params, updates), opt_state, m
+
+    return jax.jit(step, donate_argnums=(0, 1))

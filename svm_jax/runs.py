@@ -1,0 +1,82 @@
+"""A run directory's trained parts, read back: text stack, summarizer, policy.
+
+``python -m svm_jax.train`` writes them (layout in its docstring); evaluation,
+benchmarks and experiments read them through these loaders, whose errors name
+the missing file or phase.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from flax import nnx
+
+from svm_jax.config import Config
+
+
+class TrainingError(RuntimeError):
+    """A run that cannot go on (NaN loss, missing inputs); the message names phase and step."""
+
+
+def load_text(run_root: Path, cfg: Config):
+    """The run's frozen text stack (tokenizer, instruction encoder, phi)."""
+    from svm_jax.agent import TextStack
+    from svm_jax.text import load_checkpoint, load_tokenizer
+
+    d = run_root / "text"
+    for sub in ("tokenizer", "phi"):
+        if not (d / sub).exists():
+            raise TrainingError(f"{d / sub} is missing: run the text phase first")
+    tok = load_tokenizer(d / "tokenizer")
+    phi = load_checkpoint(d / "phi", "CLIPTextModelWithProjection")
+    enc = phi if cfg.text.encoder == "clip" else load_checkpoint(d / "t5", "T5EncoderModel")
+    eg, ep = nnx.split(enc)
+    pg, pp = nnx.split(phi)
+    return TextStack(tok, eg, ep, pg, pp)
+
+
+def load_summarizer(run_root: Path, cfg: Config):
+    from svm_jax.checkpoint import PhaseCheckpoints
+    from svm_jax.cotrl import summarizer as sm
+
+    g, s = nnx.split(sm.build(cfg, nnx.Rngs(0)))
+    if not (Path(run_root) / "ckpt" / "summarizer" / "latest").exists():
+        raise TrainingError(f"{run_root}: no summarizer checkpoint: run the summarizer phase first")
+    state, _ = PhaseCheckpoints(run_root / "ckpt" / "summarizer").restore(s)
+    return g, state
+
+
+def load_policy(
+    run_root: Path,
+    cfg: Config,
+    which: str = "latest",
+    phases: tuple[str, ...] = ("cotrl", "pretrain"),
+):
+    """(graphdef, params) of the run's policy: the first of ``phases`` with a checkpoint
+    (by default after CoT-RL when it ran, else after pretraining)."""
+    from svm_jax.checkpoint import PhaseCheckpoints
+    from svm_jax.models import build
+
+    g, params = nnx.split(build(cfg, nnx.Rngs(0)))
+    for phase in phases:
+        if not (Path(run_root) / "ckpt" / phase / "latest").exists():
+            continue
+        ck = PhaseCheckpoints(Path(run_root) / "ckpt" / phase)
+        if ck.latest_step() is not None:
+            if phase == "cotrl":
+                from svm_jax.cotrl import ppo, train_step
+
+                tx = ppo.make_optimizer(cfg.cotrl)
+                target = train_step.init_train_state(params, tx)._asdict()
+                state, _ = ck.restore(target, which)
+                return g, state["params"]
+            state, _ = ck.restore({"params": params, "opt": _bc_opt(cfg, params)}, which)
+            return g, state["params"]
+    raise TrainingError(f"{run_root}: no policy checkpoint under ckpt/{{{','.join(phases)}}}")
+
+
+def _bc_opt(cfg: Config, params: nnx.State) -> Any:
+    from svm_jax import pretrain
+
+    return pretrain.make_optimizer(cfg).init(params)
