@@ -49,3 +49,24 @@ def full_precision_matmuls():
 
     with jax.default_matmul_precision("highest"):
         yield
+
+
+@pytest.fixture(scope="session")
+def expert_demo_dir(tmp_path_factory):
+    """4 expert episodes (seen split, pick-and-place families, rendering on) saved in
+    the ``svm_jax.data.demos`` format: the demonstrations the training tests read."""
+    import dataclasses
+
+    from svm_jax.config import get_preset
+    from svm_jax.data import demos
+    from svm_jax.env import bank as bank_lib
+    from svm_jax.env import tabletop
+
+    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16)
+    families = ("place_offset", "stack", "inside")
+    bank = bank_lib.sample_bank(cfg, "seen", 16, seed=3, families=families)
+    env = tabletop.TabletopEnv(cfg, "seen", bank=bank)
+    data = demos.generate(env, 4, 4, seed=0, steps=cfg.episode_steps, progress=False)
+    out = tmp_path_factory.mktemp("demos")
+    demos.save(out, data, env, {"split": "seen", "preset": "tiny", "seed": 0})
+    return out

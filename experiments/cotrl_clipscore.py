@@ -1,0 +1,91 @@
+"""Does CoT-RL raise the CLIPScore reward? From a run's behaviour-cloned policy, per seed:
+
+    python experiments/cotrl_clipscore.py --run RUN_DIR [--seeds 0,1,2] [--steps 10]
+                                          [--eval-keys 4] [--set section.field=V ...]
+
+1. mean CLIPScore of the pretrained policy's beam candidates on ``--eval-keys``
+   fixed keys (``score_step``: rollout, beam search in MJX, summarize, reward; no
+   update);
+2. ``--steps`` compiled CoT-RL ``train_step``s from it (keys from the seed);
+3. the same measurement on the same keys.
+
+Prints one JSON line per seed ({"seed", "before", "after", "delta", ...}) and a
+summary line with the mean delta and its 95 % interval over seeds. The run's
+config gives every size; ``--set`` overrides cotrl fields (e.g. cotrl.lr=1e-3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+from svm_jax.xla_flags import set_mjx_cpu_flags
+
+set_mjx_cpu_flags()  # before jax is imported
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.agent import instruction_table  # noqa: E402
+from svm_jax.cotrl import ppo, train_step  # noqa: E402
+from svm_jax.env import tabletop  # noqa: E402
+from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
+
+
+def measure(run: Path, seeds: list[int], steps: int, eval_keys: int, overrides: list[str]):
+    """Yields one dict per seed (see the module docstring)."""
+    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    cfg = config_lib.apply_overrides(cfg, overrides)
+    text = load_text(run, cfg)
+    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed)
+    g, params0 = load_policy(run, cfg, phases=("pretrain",))
+    sg, sp = load_summarizer(run, cfg)
+    table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
+    tx = ppo.make_optimizer(cfg.cotrl)
+    step, score = train_step.make_steps(cfg, env, g, sg, text.phi_graphdef, tx)
+    keys = [jax.random.fold_in(jax.random.key(12345), i) for i in range(eval_keys)]
+
+    def mean_score(params):
+        return float(np.mean([float(score(params, frozen, k)["clip_score"]) for k in keys]))
+
+    before = mean_score(params0)
+    for seed in seeds:
+        t0 = time.time()
+        ts = train_step.init_train_state(jax.tree.map(lambda a: a.copy(), params0), tx)
+        train = []
+        for i in range(steps):
+            ts, m = step(ts, frozen, jax.random.fold_in(jax.random.key(seed), i))
+            train.append(float(m["clip_score"]))
+        after = mean_score(ts.params)
+        yield {"seed": seed, "steps": steps, "eval_keys": eval_keys, "before": before,
+               "after": after, "delta": after - before, "train_clip_first": train[0],
+               "train_clip_last": train[-1], "seconds": round(time.time() - t0, 1),
+               "device": jax.devices()[0].device_kind}  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--eval-keys", type=int, default=4)
+    ap.add_argument("--set", nargs="*", default=[])
+    args = ap.parse_args()
+    seeds = [int(s) for s in args.seeds.split(",")]
+    deltas = []
+    for row in measure(Path(args.run), seeds, args.steps, args.eval_keys, args.set):
+        print(json.dumps(row), flush=True)
+        deltas.append(row["delta"])
+    d = np.asarray(deltas)
+    half = 1.96 * d.std(ddof=1) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
+    print(json.dumps({"summary": "delta clip_score", "mean": float(d.mean()), "ci95": half,
+                      "seeds": len(d)}))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,79 @@
+"""python -m svm_jax.bench train_step: the one compiled CoT-RL step, timed.
+
+    python -m svm_jax.bench train_step [--preset tiny] [--reps 3] [--set section.field=V ...]
+
+Builds the policy, summarizer and phi at the preset's sizes (random init: the
+step's cost does not depend on the weights), trains the BPE tokenizer, encodes
+the task bank's instructions once, then compiles ``cotrl.train_step`` and runs
+it ``--reps`` times after one warm-up call. Prints one JSON line:
+
+* ``compile_s``: lowering + XLA compile of the whole step;
+* ``step_s``: median wall time of one step (rollout -> beam search in K MJX
+  worlds -> quantize -> summarize -> CLIPScore -> PPO epochs);
+* ``env_steps_per_step`` = B * (rollout_steps + K * T) control steps, and
+  ``env_steps_per_s`` = that / step_s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import tempfile
+import time
+
+import jax
+from flax import nnx
+
+from svm_jax import config as config_lib
+from svm_jax.agent import TextStack, instruction_table
+from svm_jax.cotrl import ppo, reward, summarizer, train_step
+from svm_jax.env import language, tabletop
+from svm_jax.models import build
+from svm_jax.text import build_encoder, train_tokenizer
+
+
+def main(argv: list[str]) -> None:
+    ap = argparse.ArgumentParser(prog="python -m svm_jax.bench train_step")
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--set", nargs="*", default=[], metavar="section.field=V")
+    args = ap.parse_args(argv)
+    cfg = config_lib.apply_overrides(config_lib.get_preset(args.preset), args.set)
+    c = cfg.cotrl
+    env = tabletop.make("seen", cfg=cfg.env)
+    with tempfile.TemporaryDirectory() as d:
+        tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, d)
+    pg, pp = nnx.split(build(cfg, nnx.Rngs(0)))
+    sg, sp = nnx.split(summarizer.build(cfg, nnx.Rngs(1)))
+    fg, fp = nnx.split(reward.build_phi(cfg, nnx.Rngs(2)))
+    tg, tp = nnx.split(build_encoder(cfg.text, rngs=nnx.Rngs(3)))
+    table = instruction_table(
+        TextStack(tok, tg, tp, fg, fp), env.bank.instructions, cfg.text.max_len
+    )
+    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, fp)
+    tx = ppo.make_optimizer(c)
+    step = train_step.make_train_step(cfg, env, pg, sg, fg, tx)
+    ts = train_step.init_train_state(pp, tx)
+    t0 = time.perf_counter()
+    compiled = step.lower(ts, frozen, jax.random.key(0)).compile()
+    compile_s = time.perf_counter() - t0
+    ts, m = compiled(ts, frozen, jax.random.key(0))
+    jax.block_until_ready(m)
+    times = []
+    for i in range(args.reps):
+        t0 = time.perf_counter()
+        ts, m = compiled(ts, frozen, jax.random.key(i + 1))
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    step_s = statistics.median(times)
+    n_env = c.num_envs * (c.rollout_steps + c.beam_width * c.beam_horizon)
+    dev = jax.devices()[0]
+    print(json.dumps({
+        "bench": "train_step", "preset": args.preset, "overrides": args.set,
+        "num_envs": c.num_envs, "beam_width": c.beam_width, "beam_horizon": c.beam_horizon,
+        "rollout_steps": c.rollout_steps, "ppo_epochs": c.ppo_epochs, "image_size": cfg.env.image_size,
+        "compile_s": round(compile_s, 2), "step_s": round(step_s, 4), "reps": args.reps,
+        "env_steps_per_step": n_env, "env_steps_per_s": round(n_env / step_s, 2),
+        "clip_score": float(m["clip_score"]), "device": dev.device_kind, "platform": dev.platform,
+    }), flush=True)  # fmt: skip

@@ -1,0 +1,104 @@
+"""Hand-written tasks: a task bank from JSON lines instead of sampled ones.
+
+Each line is one task::
+
+    {"scene": [{"color": "red", "shape": "cube", "size": "medium"},
+               {"color": "blue", "shape": "plate", "size": "large"}],
+     "spec": {"family": "place_offset", "objects": [0, 1], "relation": "left",
+              "distance_cm": 10.0},
+     "instruction": "put the red cube 10 cm to the left of the blue plate"}
+
+``scene`` lists the objects on the table (at least the ones the spec names);
+``spec`` is a task spec in the ``svm_jax.env.spec`` JSON form whose ``objects``
+index ``scene``; ``instruction`` is the text the policy reads (any wording).
+Each scene object takes a free catalogue slot of the split with the same shape
+and size; the layout is sampled (seeded) until the expert's plan is feasible.
+Errors name the line and the problem (unknown colour, no slot for a shape, ...).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from svm_jax.config import EnvConfig
+from svm_jax.env import bank as bank_lib
+from svm_jax.env import scene as scene_lib
+from svm_jax.env.spec import SEEN_COLORS, ChainSpec, ObjectDesc, SpecError, spec_from_json, validate
+
+
+class TaskFileError(ValueError):
+    """A hand-written task that cannot be used; the message names the line."""
+
+
+def parse_line(text: str, where: str) -> tuple[tuple[ObjectDesc, ...], Any, str]:
+    """(scene, spec, instruction) of one JSON line."""
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise TaskFileError(f"{where}: not JSON ({e.msg})") from None
+    missing = [k for k in ("scene", "spec", "instruction") if k not in obj]
+    if missing:
+        raise TaskFileError(f"{where}: missing key(s) {missing}")
+    try:
+        scene = tuple(ObjectDesc(**o) for o in obj["scene"])
+        spec = spec_from_json(obj["spec"])
+        validate(spec, scene)
+    except (TypeError, ValueError) as e:
+        raise TaskFileError(f"{where}: {e}") from None
+    return scene, spec, str(obj["instruction"])
+
+
+def _slots(scene: tuple[ObjectDesc, ...], cat, where: str) -> list[int]:
+    free = list(range(len(cat)))
+    out = []
+    for o in scene:
+        match = [k for k in free if cat[k].shape == o.shape and cat[k].size == o.size]
+        if not match:
+            have = sorted({(c.shape, c.size) for c in cat})
+            raise TaskFileError(f"{where}: no free catalogue slot for a {o.size} {o.shape}; "
+                                f"the split has {have}")  # fmt: skip
+        out.append(match[0])
+        free.remove(match[0])
+    return out
+
+
+def bank_from_file(cfg: EnvConfig, split: str, path: str | Path, seed: int = 0) -> bank_lib.Bank:
+    """A Bank whose entries are the file's tasks, in order."""
+    p = Path(path)
+    if not p.exists():
+        raise TaskFileError(f"{p}: no such file")
+    lines = [(i + 1, ln) for i, ln in enumerate(p.read_text().splitlines()) if ln.strip()]
+    if not lines:
+        raise TaskFileError(f"{p}: no tasks")
+    cat = scene_lib.catalogue(split)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for n, ln in lines:
+        where = f"{p}:{n}"
+        scene, spec, text = parse_line(ln, where)
+        slots = _slots(scene, cat, where)
+        descs = [ObjectDesc(SEEN_COLORS[0], c.shape, c.size) for c in cat]  # parked
+        for k, o in zip(slots, scene, strict=True):
+            descs[k] = o
+        on = np.zeros(len(cat), bool)
+        on[slots] = True
+        cspec = bank_lib._to_catalogue(spec, slots)
+        s_tasks = spec.tasks if isinstance(spec, ChainSpec) else (spec,)
+        prims = [q for t in s_tasks for q in bank_lib._plan_atomic(t, slots, cat)]
+        for _ in range(50):
+            pos = bank_lib._layout(rng, on, cat)
+            if pos is not None and bank_lib._simulate(prims, pos, on, cat):
+                break
+        else:
+            raise TaskFileError(f"{where}: no feasible layout found for this task in 50 tries")
+        rows.append(dict(on=on, pos=pos, descs=tuple(descs), spec=cspec, prims=prims, text=text,
+                         tasks=[bank_lib._task_row(t, slots, cat) for t in s_tasks],
+                         yaw=rng.uniform(-np.pi, np.pi, len(cat))))  # fmt: skip
+    try:
+        return bank_lib._stack(rows, cfg, None, len(cat))
+    except SpecError as e:
+        raise TaskFileError(f"{p}: {e}") from None

@@ -1,0 +1,323 @@
+"""python -m svm_jax.evaluate --run RUN_DIR: the paper's tables for a run's policy.
+
+    python -m svm_jax.evaluate --run runs/tiny-... [--episodes 32] [--tables 1,3,4,5]
+                               [--instructions FILE] [--runs RUN_DIR ...] [--which best]
+
+Tables (markdown ``tables.md`` and one CSV per table under RUN_DIR/eval/):
+
+* Table 1: seen, unseen and long-horizon success rate and spatial error (cm);
+* Table 3: decoder runtime per control step (ms) and compiled peak memory, the
+  run's decoder beside the other one at the same width and depth;
+* Table 4: robustness: distractors medium / high, depth noise 10 % / 20 %;
+* Table 5: canonical vs paraphrased (held-out templates) instructions.
+
+Each cell is mean ± 95 % confidence interval (1.96 standard errors over episodes;
+with several ``--runs``, over the pooled episodes of all seeds). Beside the
+trained policy, each table has the scripted expert (upper reference: it reads the
+simulator state) and a uniform random policy (lower reference).
+
+``--instructions FILE`` evaluates on hand-written tasks instead: JSON lines, each
+``{"scene": [{"color", "shape", "size"}, ...], "spec": <task spec JSON>,
+"instruction": "..."}`` (format in the README); it writes ``instructions.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from svm_jax.xla_flags import set_mjx_cpu_flags
+
+set_mjx_cpu_flags()  # before jax is imported
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.config import Config  # noqa: E402
+
+EVAL_SEED = 1_000_003
+"""Task banks for evaluation are drawn with seed EVAL_SEED + cfg.seed (training uses cfg.seed)."""
+
+
+def ci95(x: np.ndarray) -> tuple[float, float]:
+    """Mean and the half-width of its normal-approximation 95 % interval."""
+    x = np.asarray(x, np.float64)
+    if len(x) < 2:
+        return float(x.mean()) if len(x) else float("nan"), float("nan")
+    return float(x.mean()), float(1.96 * x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def fmt(x: np.ndarray, scale: float = 1.0, digits: int = 1) -> str:
+    m, h = ci95(np.asarray(x) * scale)
+    return f"{m:.{digits}f} ± {h:.{digits}f}"
+
+
+# --------------------------------------------------------------------------- rollouts
+
+
+def run_actor(env: Any, actor: tuple, episodes: int, batch: int, seed: int, steps: int) -> dict:
+    """Per-episode success, spatial_error_cm, subtasks, n_subtasks, bank_index (numpy)."""
+    from svm_jax.data import demos
+
+    batch = min(batch, episodes)
+    return demos.generate(env, episodes, batch, seed, steps, record_obs=False, progress=False,
+                          actor=actor)  # fmt: skip
+
+
+def _steps(env: Any, split: str) -> int:
+    return env.cfg.long_horizon_steps if split == "long_horizon" else env.cfg.episode_steps
+
+
+class Evaluator:
+    """Rolls the run's policy, the expert and a random policy out under conditions."""
+
+    def __init__(self, cfg: Config, text: Any, policies: list[tuple[Any, Any]], episodes: int):
+        self.cfg, self.text, self.policies, self.episodes = cfg, text, policies, episodes
+
+    def env(self, split: str, state_only: bool = False, **overrides: Any):
+        from svm_jax.env import tabletop
+
+        if state_only:
+            overrides["obs_mode"] = "state"
+        seed = EVAL_SEED + self.cfg.seed
+        return tabletop.make(split, cfg=self.cfg.env, seed=seed, **overrides)
+
+    def condition(self, split: str, **overrides: Any) -> dict[str, dict]:
+        """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides."""
+        from svm_jax import agent
+
+        out: dict[str, dict] = {}
+        b, seed = self.cfg.train.eval_batch, self.cfg.seed
+        env = self.env(split, **overrides)
+        steps = _steps(env, split)
+        table = agent.instruction_table(self.text, env.bank.instructions, self.cfg.text.max_len)
+        runs = []
+        for g, p in self.policies:
+            runs.append(
+                run_actor(env, agent.policy_actor(g, p, table), self.episodes, b, seed, steps)
+            )
+        out["policy"] = {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}
+        plain = self.env(split, state_only=True, **overrides)
+        out["expert"] = run_actor(plain, agent.expert_actor(plain), self.episodes, b, seed, steps)
+        out["random"] = run_actor(plain, agent.random_actor(), self.episodes, b, seed, steps)
+        return out
+
+
+def _row(name: str, res: dict) -> dict:
+    return {"policy": name, "episodes": len(res["success"]),
+            "success": float(np.mean(res["success"])),
+            "success_pct": fmt(res["success"], 100.0),
+            "spatial_error_cm": fmt(res["spatial_error_cm"]),
+            "subtasks_pct": fmt(res["subtasks"] / np.maximum(res["n_subtasks"], 1), 100.0)}  # fmt: skip
+
+
+def quick_table(run_root: Path, cfg: Config, text: Any, episodes: int) -> list[dict]:
+    """The seen split only (the train command's last phase)."""
+    from svm_jax.runs import load_policy
+
+    ev = Evaluator(cfg, text, [load_policy(run_root, cfg)], episodes)
+    res = ev.condition("seen")
+    return [_row(n, res[n]) for n in ("policy", "expert", "random")]
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def write_table(stem: Path, title: str, rows: list[dict], columns: list[str] | None = None) -> str:
+    """rows -> ``stem``.md and ``stem``.csv; returns the markdown."""
+    columns = columns or [k for k in rows[0] if k != "success"]
+    md = [f"### {title}", "", "| " + " | ".join(columns) + " |",
+          "|" + "---|" * len(columns)]  # fmt: skip
+    md += ["| " + " | ".join(str(r.get(c, "")) for c in columns) + " |" for r in rows]
+    text = "\n".join(md) + "\n"
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    Path(f"{stem}.md").write_text(text)
+    with open(f"{stem}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    return text
+
+
+def table1(ev: Evaluator) -> list[dict]:
+    rows = []
+    results = {s: ev.condition(s) for s in ("seen", "unseen", "long_horizon")}
+    for name in ("policy", "expert", "random"):
+        r = {"policy": name}
+        for s, res in results.items():
+            r[f"{s} success %"] = fmt(res[name]["success"], 100.0)
+            r[f"{s} error cm"] = fmt(res[name]["spatial_error_cm"])
+        rows.append(r)
+    return rows
+
+
+def table4(ev: Evaluator) -> list[dict]:
+    conds = {"distractors medium": {"distractors": "medium"},
+             "distractors high": {"distractors": "high"},
+             "depth noise 10%": {"depth_noise": 0.1}, "depth noise 20%": {"depth_noise": 0.2}}  # fmt: skip
+    results = {c: ev.condition("seen", **o) for c, o in conds.items()}
+    return [{"policy": n, **{f"{c} success %": fmt(results[c][n]["success"], 100.0) for c in conds}}
+            for n in ("policy", "expert", "random")]  # fmt: skip
+
+
+def table5(ev: Evaluator) -> list[dict]:
+    conds = {"canonical": {"paraphrase": "canonical"}, "paraphrased": {"paraphrase": "heldout"}}
+    results = {c: ev.condition("seen", **o) for c, o in conds.items()}
+    rows = []
+    for n in ("policy", "expert", "random"):
+        r = {"policy": n}
+        for c in conds:
+            r[f"{c} success %"] = fmt(results[c][n]["success"], 100.0)
+            r[f"{c} error cm"] = fmt(results[c][n]["spatial_error_cm"])
+        rows.append(r)
+    return rows
+
+
+def table3(cfg: Config) -> list[dict]:
+    """Decoder runtime per closed-loop step at the episode length, and compiled memory."""
+    from flax import nnx
+
+    from svm_jax.bench.decoder import bench_step
+    from svm_jax.models.policy import make_decoder
+
+    rows = []
+    h = cfg.env.episode_steps
+    for decoder in ("mamba", "transformer"):
+        c = dataclasses.replace(
+            cfg, model=dataclasses.replace(cfg.model, decoder=decoder, max_horizon=h)
+        )
+        g, s = nnx.split(make_decoder(c, nnx.Rngs(0)))
+        res = bench_step(g, s, 1, h, cfg.model.d_model, warmup=5)
+        rows.append({"decoder": decoder + (" (this run)" if decoder == cfg.model.decoder else ""),
+                     "ms per step": f"{res['ms_per_step']:.3f}",
+                     "compiled peak MiB": f"{res.get('compiled_peak_bytes', 0) / 2**20:.2f}",
+                     "horizon": h, "device": jax.devices()[0].device_kind})  # fmt: skip
+    return rows
+
+
+# --------------------------------------------------------------------------- plots, GIF
+
+
+def plot_curves(run_root: Path) -> Path | None:
+    """Learning curves (loss per phase, CoT-RL CLIPScore) from metrics.jsonl -> curves.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    f = run_root / "metrics.jsonl"
+    if not f.exists():
+        return None
+    rows = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+    panels = [("pretrain", "loss"), ("pretrain", "mse"), ("cotrl", "clip_score"),
+              ("summarizer", "loss"), ("text", "loss"), ("cotrl", "loss")]  # fmt: skip
+    panels = [(p, k) for p, k in panels if any(r["phase"] == p and k in r for r in rows)]
+    if not panels:
+        return None
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 2.8), squeeze=False)
+    for ax, (p, k) in zip(axes[0], panels, strict=True):
+        pts = [(r["step"], r[k]) for r in rows if r["phase"] == p and k in r]
+        ax.plot(*zip(*pts, strict=True), marker="o" if len(pts) < 20 else None, ms=3)
+        ax.set_title(f"{p}: {k}", fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        if k in ("loss", "mse") and all(v > 0 for _, v in pts):
+            ax.set_yscale("log")
+    fig.tight_layout()
+    out = run_root / "curves.png"
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def write_gif(run_root: Path, cfg: Config, text: Any, episodes: int, size: int = 128) -> Path:
+    """The policy's first ``episodes`` evaluation episodes on the seen split, from the
+    camera (the observation's RGB, upscaled), side by side -> episodes.gif."""
+    from PIL import Image
+
+    from svm_jax import agent
+    from svm_jax.env import rollout, tabletop
+    from svm_jax.runs import load_policy
+
+    env = tabletop.make("seen", cfg=cfg.env, seed=EVAL_SEED + cfg.seed)
+    g, p = load_policy(run_root, cfg)
+    table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    act, carry0 = agent.policy_actor(g, p, table)
+    run = jax.jit(rollout.make_rollout(env, act, cfg.env.episode_steps, record_obs=True))
+    _, traj = run(
+        jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 0), episodes), carry0
+    )
+    rgb = np.asarray(jax.device_get(traj.obs.rgb))  # [E, T, H, W, 3]
+    frames = np.concatenate(list(rgb), axis=2)  # [T, H, E*W, 3]
+    frames = (np.clip(frames, 0, 1) * 255).astype(np.uint8)
+    scale = max(size // frames.shape[1], 1)
+    imgs = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
+            for f in frames[::2]]  # fmt: skip
+    out = run_root / "episodes.gif"
+    imgs[0].save(out, save_all=True, append_images=imgs[1:], duration=80, loop=0)
+    return out
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> None:
+    from svm_jax.runs import TrainingError, load_policy, load_text
+
+    ap = argparse.ArgumentParser(
+        prog="python -m svm_jax.evaluate", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument("--run", required=True, help="run directory (its config and checkpoints)")
+    ap.add_argument("--runs", nargs="*", default=[], help="more run directories (seeds) to pool")
+    ap.add_argument(
+        "--episodes", type=int, default=0, help="episodes per condition (0: train.eval_episodes)"
+    )
+    ap.add_argument("--tables", default="1,3,4,5", help="which tables (comma-separated)")
+    ap.add_argument("--which", default="latest", choices=["latest", "best"], help="checkpoint")
+    ap.add_argument("--instructions", default="", help="JSON-lines file of hand-written tasks")
+    args = ap.parse_args(argv)
+    root = Path(args.run)
+    try:
+        f = root / "config.json"
+        if not f.exists():
+            raise TrainingError(f"--run {root}: {f} does not exist (not a run directory)")
+        cfg = config_lib.from_dict(json.loads(f.read_text()))
+        text = load_text(root, cfg)
+        policies = [load_policy(Path(r), cfg, args.which) for r in [args.run, *args.runs]]
+    except (TrainingError, config_lib.ConfigError) as e:
+        raise SystemExit(f"evaluate: {e}") from None
+    ev = Evaluator(cfg, text, policies, args.episodes or cfg.train.eval_episodes)
+    out = root / "eval"
+    t0 = time.time()
+    md = [
+        f"# Evaluation of {root} ({ev.episodes} episodes per condition, {len(policies)} run(s))\n"
+    ]
+    if args.instructions:
+        from svm_jax.env.handwritten import load_instructions
+
+        rows = load_instructions(args.instructions, ev)
+        print(write_table(out / "instructions", "Hand-written instructions", rows))
+        return
+    tables = {"1": ("Table 1: success rate (%) and spatial error (cm)", lambda: table1(ev)),
+              "4": ("Table 4: robustness (success %)", lambda: table4(ev)),
+              "5": ("Table 5: canonical vs paraphrased instructions", lambda: table5(ev)),
+              "3": ("Table 3: decoder runtime per step and memory", lambda: table3(cfg))}  # fmt: skip
+    for t in args.tables.split(","):
+        if t not in tables:
+            raise SystemExit(f"evaluate: unknown table {t!r}; known: {sorted(tables)}")
+        title, fn = tables[t]
+        text_md = write_table(out / f"table{t}", title, fn())
+        print(text_md, flush=True)
+        md.append(text_md)
+    (out / "tables.md").write_text("\n".join(md))
+    print(f"wrote {out}/tables.md in {time.time() - t0:.0f}s")
+
+
+if __name__ == "__main__":
+    main()

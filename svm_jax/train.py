@@ -1,0 +1,492 @@
+"""python -m svm_jax.train: demonstrations -> text -> summarizer -> pretraining -> CoT-RL -> eval.
+
+    python -m svm_jax.train                          # the tiny preset, a new run directory
+    python -m svm_jax.train --preset paper --model.decoder transformer
+    python -m svm_jax.train --resume runs/tiny-20261214-2100
+
+Every config field is a flag (``--section.field VALUE``; ``--help`` lists them
+with their documentation). Phases run in order and each is skipped when its
+output exists, so ``--resume`` after a kill (even ``kill -9``) picks up the
+phase that was running from its last checkpoint (``train.ckpt_every``).
+
+A run directory holds:
+  config.json         the resolved config (``--resume`` reads it back)
+  metrics.jsonl       one JSON row per logged step: {"phase", "step", ...metrics}
+  tb/                 TensorBoard event files (same scalars)
+  demos/              the expert demonstrations (``svm_jax.data.demos`` format)
+  text/               tokenizer, phi (CLIP-style, HF format), the instruction encoder
+  ckpt/<phase>/       orbax checkpoints: latest/ and best/
+  phases/<phase>.json the one-line summary of a finished phase
+  eval.md, eval.csv   the evaluation table (seen split: policy, expert, random)
+  curves.png          learning curves; episodes.gif: evaluation episodes from the camera
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from svm_jax.xla_flags import set_mjx_cpu_flags
+
+set_mjx_cpu_flags()  # before jax is imported
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from flax import nnx  # noqa: E402
+
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.config import Config  # noqa: E402
+from svm_jax.runs import TrainingError, load_policy, load_summarizer, load_text  # noqa: E402
+
+PHASES = ("demos", "text", "summarizer", "pretrain", "cotrl", "eval")
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def field_docs() -> dict[str, str]:
+    """ "section.field" -> the docstring under the field in config.py (first line)."""
+    tree = ast.parse(inspect.getsource(config_lib))
+    sections = {f.type if isinstance(f.type, str) else f.type.__name__: f.name
+                for f in dataclasses.fields(Config) if dataclasses.is_dataclass(f.type) or
+                isinstance(f.type, str) and f.type.endswith("Config")}  # fmt: skip
+    docs: dict[str, str] = {}
+    for node in tree.body:
+        if not isinstance(node, ast.ClassDef) or node.name not in sections:
+            continue
+        body = node.body
+        for a, b in zip(body, body[1:] + [None], strict=True):
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name):
+                doc = ""
+                if isinstance(b, ast.Expr) and isinstance(getattr(b, "value", None), ast.Constant):
+                    doc = str(b.value.value).strip().split("\n")[0]
+                docs[f"{sections[node.name]}.{a.target.id}"] = doc
+    return docs
+
+
+def config_paths() -> list[str]:
+    out = []
+    for f in dataclasses.fields(Config):
+        kind = config_lib.field_type(f.name)
+        if dataclasses.is_dataclass(kind):
+            out += [f"{f.name}.{g.name}" for g in dataclasses.fields(kind)]
+    return out
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m svm_jax.train",
+        usage="%(prog)s [--preset P] [--run DIR | --resume DIR] [--phases A,B] [--section.field V ...]",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Presets: "
+        + ", ".join(sorted(config_lib.PRESETS))
+        + ". Phases: "
+        + ", ".join(PHASES),
+    )
+    ap.add_argument("--preset", default="tiny", help="named preset (default: tiny)")
+    ap.add_argument("--run", default="", help="run directory (default: runs/<preset>-<time>)")
+    ap.add_argument("--resume", default="", metavar="RUN_DIR", help="continue a run")
+    ap.add_argument("--phases", default=",".join(PHASES), help="comma-separated phases to run")
+    ap.add_argument("--demos", default="", help="use this demonstration directory (copied in)")
+    ap.add_argument("--seed", type=int, default=None, help="config seed")
+    docs = field_docs()
+    base = Config()
+    g = ap.add_argument_group("config fields (--section.field VALUE)")
+    for path in config_paths():
+        section, name = path.split(".")
+        default = getattr(getattr(base, section), name)
+        g.add_argument(f"--{path}", dest=f"cfg:{path}", default=None, metavar="V",
+                       help=f"{docs.get(path, '')} [tiny: {default}]".replace("%", "%%"))  # fmt: skip
+    return ap
+
+
+def resolve(args: argparse.Namespace) -> tuple[Config, Path]:
+    """(config, run dir) from the parsed flags; ConfigError names a bad field."""
+    overrides = [
+        f"{k[4:]}={v}" for k, v in vars(args).items() if k.startswith("cfg:") and v is not None
+    ]
+    if args.resume:
+        root = Path(args.resume)
+        f = root / "config.json"
+        if not f.exists():
+            raise TrainingError(f"--resume {root}: {f} does not exist (not a run directory)")
+        cfg = config_lib.from_dict(json.loads(f.read_text()))
+        if overrides or args.seed is not None:
+            raise config_lib.ConfigError("--resume takes the run's config; drop the overrides")
+        return cfg, root
+    cfg = config_lib.get_preset(args.preset)
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, seed=args.seed)
+    cfg = config_lib.apply_overrides(cfg, overrides)
+    root = Path(args.run or f"runs/{cfg.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+    return cfg, root
+
+
+# --------------------------------------------------------------------------- the run directory
+
+
+class Run:
+    """Files of a run directory; metrics go to metrics.jsonl and TensorBoard."""
+
+    def __init__(self, root: Path, cfg: Config):
+        self.root, self.cfg = root, cfg
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "phases").mkdir(exist_ok=True)
+        f = root / "config.json"
+        if not f.exists():
+            f.write_text(json.dumps(config_lib.to_dict(cfg), indent=1))
+        self._tb = None
+
+    @property
+    def tb(self):
+        if self._tb is None:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.root / "tb"))
+        return self._tb
+
+    def done(self, phase: str) -> bool:
+        return (self.root / "phases" / f"{phase}.json").exists()
+
+    def finish(self, phase: str, summary: dict) -> None:
+        f = self.root / "phases" / f"{phase}.json"
+        f.write_text(json.dumps(summary))
+        print(f"[{phase}] done: " + json.dumps(summary), flush=True)
+
+    def truncate(self, phase: str, after: int) -> None:
+        """Drop metric rows of ``phase`` past step ``after`` (they are redone on resume)."""
+        f = self.root / "metrics.jsonl"
+        if not f.exists():
+            return
+        rows = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+        keep = [r for r in rows if not (r["phase"] == phase and r["step"] > after)]
+        f.write_text("".join(json.dumps(r) + "\n" for r in keep))
+
+    def log(self, phase: str, step: int, metrics: dict[str, float]) -> None:
+        row = {"phase": phase, "step": step, **{k: float(v) for k, v in metrics.items()}}
+        with open(self.root / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        for k, v in metrics.items():
+            self.tb.add_scalar(f"{phase}/{k}", float(v), step)
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _progress(total: int, desc: str, initial: int = 0):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, mininterval=2.0, dynamic_ncols=True,
+                disable=None if sys.stderr.isatty() else False, file=sys.stderr)  # fmt: skip
+
+
+def _kill_point(phase: str, step: int) -> None:
+    """Tests simulate ``kill -9`` here: SVM_JAX_KILL_AT="phase:step" (after that step's checkpoint)."""
+    if os.environ.get("SVM_JAX_KILL_AT") == f"{phase}:{step}":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _check_finite(phase: str, step: int, metrics: dict[str, float], ckpt_step: int | None) -> None:
+    bad = {k: v for k, v in metrics.items() if not math.isfinite(v)}
+    if bad:
+        kept = f"the last good checkpoint is step {ckpt_step}" if ckpt_step else "no checkpoint yet"
+        raise TrainingError(f"{phase} step {step}: non-finite {bad}; stopped ({kept})")
+
+
+# --------------------------------------------------------------------------- phases
+
+
+def env_for(cfg: Config, split: str = "seen", seed: int | None = None, **overrides: Any):
+    from svm_jax.env import tabletop
+
+    return tabletop.make(split, cfg=cfg.env, seed=cfg.seed if seed is None else seed, **overrides)
+
+
+def phase_demos(run: Run, demos_from: str = "") -> dict:
+    """Expert demonstrations on the seen split; chunks are saved as they finish."""
+    from svm_jax.data import demos
+
+    cfg, out = run.cfg, run.root / "demos"
+    if demos_from:
+        shutil.copytree(demos_from, out, dirs_exist_ok=True)
+        data, _ = demos.load(out)
+        return {"episodes": len(data["success"]), "success": float(data["success"].mean()),
+                "from": demos_from}  # fmt: skip
+    parts = out / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    done = []
+    for i in range(len(list(parts.glob("chunk_*.npz")))):
+        with np.load(parts / f"chunk_{i:04d}.npz") as z:
+            done.append({k: z[k] for k in z.files})
+    env = env_for(cfg)
+    t = cfg.train
+    bar = _progress(
+        t.demo_episodes, "demos", initial=min(len(done) * t.demo_batch, t.demo_episodes)
+    )
+
+    def on_chunk(i, chunk):
+        tmp = parts / f"chunk_{i:04d}.tmp.npz"
+        np.savez(tmp, **chunk)
+        os.replace(tmp, parts / f"chunk_{i:04d}.npz")
+        bar.update(len(chunk["success"]))
+        bar.set_postfix(success=f"{chunk['success'].mean():.2f}")
+        _kill_point("demos", i)
+
+    data = demos.generate(env, t.demo_episodes, t.demo_batch, cfg.seed, cfg.env.episode_steps,
+                          progress=False, done_chunks=done, on_chunk=on_chunk)  # fmt: skip
+    bar.close()
+    demos.save(out, data, env, {"split": "seen", "preset": cfg.name, "seed": cfg.seed})
+    shutil.rmtree(parts)
+    return {"episodes": len(data["success"]), "success": float(data["success"].mean())}
+
+
+def phase_text(run: Run) -> dict:
+    """Tokenizer (BPE on the task language), phi (contrastive, then frozen), encoder T."""
+    from svm_jax.cotrl import reward
+    from svm_jax.env import language
+    from svm_jax.text import build_encoder, save_checkpoint, train_tokenizer
+
+    cfg, out = run.cfg, run.root / "text"
+    t0 = time.time()
+    tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, out / "tokenizer")
+    t = cfg.train
+    items = reward.task_texts(t.phi_specs, seed=cfg.seed, paraphrases=2)
+    data = reward.phi_batch(tok, items, cfg.text.max_len)
+    phi = reward.build_phi(cfg, nnx.Rngs(cfg.seed + 11))
+    summary: dict[str, Any] = {}
+    if not cfg.text.clip_dir and t.phi_steps > 0:
+        phi, hist = reward.train_phi(phi, data, steps=t.phi_steps, lr=cfg.cotrl.phi_lr,
+                                     groups_per_batch=min(t.phi_groups, len(items)),
+                                     temperature=cfg.cotrl.phi_temperature, seed=cfg.seed)  # fmt: skip
+        for i, h in enumerate(hist):
+            if (i + 1) % t.log_every == 0:
+                run.log("text", i + 1, h)
+        _check_finite("text", len(hist), hist[-1], None)
+        summary = {"phi_loss": hist[-1]["loss"], "phi_top1": hist[-1]["top1"]}
+    save_checkpoint(phi, out / "phi")
+    if cfg.text.encoder == "t5":
+        save_checkpoint(build_encoder(cfg.text, "t5", rngs=nnx.Rngs(cfg.seed + 12)), out / "t5")
+    return summary | {"seconds": round(time.time() - t0, 1)}
+
+
+def _summarizer_data(cfg: Config, demo_dir: Path, tok: Any):
+    """Full successful demonstrations -> descriptions, plus beam-horizon windows ->
+    motion descriptions (what a CoT-RL candidate of T steps is summarised from)."""
+    from svm_jax.cotrl import summarizer as sm
+    from svm_jax.data import demos
+    from svm_jax.env.spec import ObjectDesc, spec_from_json
+    from svm_jax.text import encode
+
+    runs, texts = sm.demo_pairs(str(demo_dir), cfg.cotrl.quant_deadband)
+    data, meta = demos.load(demo_dir)
+    rng = np.random.default_rng(cfg.seed)
+    n, t_all = data["valid"].shape
+    h = cfg.cotrl.beam_horizon
+    e = rng.integers(0, n, size=4 * n)
+    lengths = data["valid"].sum(1).astype(int)
+    s = np.array([rng.integers(0, max(lengths[i] - h, 0) + 1) for i in e])
+    t = np.minimum(s[:, None] + np.arange(h), t_all - 1)
+    specs = [spec_from_json(meta["specs"][i]) for i in e]
+    scenes = [tuple(ObjectDesc(**o) for o in meta["scenes"][i]) for i in e]
+    wruns, wtexts = sm.demo_texts(data["actions"][e[:, None], t], np.ones((len(e), h)),
+                                  np.zeros(len(e)), specs, scenes, cfg.cotrl.quant_deadband)  # fmt: skip
+    m = cfg.cotrl.sum_max_runs
+    pad = lambda a: np.pad(np.asarray(a)[:, :m], ((0, 0), (0, max(m - np.asarray(a).shape[1], 0))))
+    allruns = tuple(np.concatenate([pad(a), pad(b)]) for a, b in zip(runs, wruns, strict=True))
+    ids, mask = encode(tok, texts + wtexts, cfg.cotrl.summary_len)
+    return sm.to_batch(allruns, ids, mask, m)
+
+
+def phase_summarizer(run: Run, text) -> dict:
+    from svm_jax.checkpoint import PhaseCheckpoints
+    from svm_jax.cotrl import summarizer as sm
+
+    cfg = run.cfg
+    data = _summarizer_data(cfg, run.root / "demos", text.tok)
+    model = sm.build(cfg, nnx.Rngs(cfg.seed + 21))
+    t = cfg.train
+    model, hist = sm.train_summarizer(model, data, steps=t.sum_steps, lr=cfg.cotrl.sum_lr,
+                                      batch_size=t.sum_batch, seed=cfg.seed)  # fmt: skip
+    for i, h in enumerate(hist):
+        if (i + 1) % t.log_every == 0:
+            run.log("summarizer", i + 1, h)
+    _check_finite("summarizer", len(hist), hist[-1], None)
+    PhaseCheckpoints(run.root / "ckpt" / "summarizer").save(len(hist), nnx.state(model), {})
+    return {"loss": hist[-1]["loss"], "pairs": int(data.symbols.shape[0])}
+
+
+def _demo_tables(run: Run, text):
+    """Instruction tables over the demonstration episodes ([N, L, d], [N, L])."""
+    from svm_jax.agent import instruction_table
+    from svm_jax.data import demos
+
+    data, meta = demos.load(run.root / "demos")
+    table = instruction_table(text, meta["instructions"], run.cfg.text.max_len)
+    return data, table
+
+
+def _loop(run: Run, phase: str, total: int, state: Any, step_fn, meta_fn=None) -> tuple[Any, dict]:
+    """The shared host loop: resume, checkpoints every ckpt_every, logs, NaN stop.
+
+    ``state`` is the phase's pytree (parameters, optimizer state, ...);
+    ``step_fn(state, i) -> (state, metrics)`` runs step i (0-based) on device.
+    The best checkpoint is the one with the lowest mean ``loss`` over the interval
+    (``score`` in the metrics overrides it).
+    """
+    from svm_jax.checkpoint import PhaseCheckpoints
+
+    t = run.cfg.train
+    ck = PhaseCheckpoints(run.root / "ckpt" / phase)
+    start = 0
+    if ck.latest_step() is not None:
+        state, saved = ck.restore(state)
+        start = int(saved["step"])
+        print(f"[{phase}] resumed at step {start}", flush=True)
+    run.truncate(phase, start)
+    bar = _progress(total, phase, initial=start)
+    window: list[dict] = []
+    last_ck = start or None
+    for i in range(start, total):
+        state, m = step_fn(state, i)
+        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        _check_finite(phase, i + 1, m, last_ck)
+        window.append(m)
+        bar.update(1)
+        bar.set_postfix(loss=f"{m.get('loss', float('nan')):.4f}")
+        if (i + 1) % t.log_every == 0 or i + 1 == total:
+            run.log(phase, i + 1, {k: np.mean([w[k] for w in window[-t.log_every :]]) for k in m})
+        if (i + 1) % t.ckpt_every == 0 or i + 1 == total:
+            key = "score" if "score" in m else "loss"
+            score = float(np.mean([w[key] for w in window[-t.ckpt_every :]]))
+            ck.save(i + 1, state, {"step": i + 1, **(meta_fn(state) if meta_fn else {})}, score)
+            last_ck = i + 1
+            _kill_point(phase, i + 1)
+    bar.close()
+    last = window[-1] if window else {}
+    return state, last
+
+
+def phase_pretrain(run: Run, text) -> dict:
+    """Eq. 6 on the demonstrations (teacher forcing, parallel decoder)."""
+    from svm_jax import pretrain
+    from svm_jax.data import demos
+    from svm_jax.models import build
+
+    cfg, t = run.cfg, run.cfg.train
+    data, table = _demo_tables(run, text)
+    g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
+    tx = pretrain.make_optimizer(cfg)
+    step = pretrain.make_bc_step(cfg, g, tx)
+
+    def step_fn(state, i):
+        host = demos.batch_at(data, i, t.bc_batch, t.bc_window, cfg.seed)
+        p, o, m = step(
+            state["params"], state["opt"], pretrain.to_batch(host, table.tokens, table.mask)
+        )
+        return {"params": p, "opt": o}, m
+
+    state, last = _loop(run, "pretrain", t.bc_steps, {"params": params, "opt": tx.init(params)},
+                        step_fn)  # fmt: skip
+    return {"steps": t.bc_steps, **{k: round(v, 5) for k, v in last.items()}}
+
+
+def phase_cotrl(run: Run, text) -> dict:
+    """CoT-RL fine-tuning: the one compiled train_step, from the pretrained policy."""
+    from svm_jax.agent import instruction_table
+    from svm_jax.cotrl import ppo, train_step
+
+    cfg = run.cfg
+    env = env_for(cfg)
+    g, params = load_policy(run.root, cfg, phases=("pretrain",))
+    sg, sp = load_summarizer(run.root, cfg)
+    table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
+    tx = ppo.make_optimizer(cfg.cotrl)
+    step = train_step.make_train_step(cfg, env, g, sg, text.phi_graphdef, tx)
+    ts0 = train_step.init_train_state(params, tx)._asdict()
+    base = jax.random.key(cfg.seed + 31)
+
+    def step_fn(state, i):
+        ts, m = step(train_step.TrainState(**state), frozen, jax.random.fold_in(base, i))
+        m = dict(m)
+        m["score"] = -m["clip_score"]
+        return ts._asdict(), m
+
+    _, last = _loop(run, "cotrl", cfg.train.cotrl_steps, ts0, step_fn)
+    return {"steps": cfg.train.cotrl_steps, **{k: round(v, 5) for k, v in last.items()}}
+
+
+def phase_eval(run: Run, text) -> dict:
+    """The seen split: trained policy vs the expert and a random policy; eval.md/.csv,
+    curves.png and episodes.gif."""
+    from svm_jax import evaluate
+
+    rows = evaluate.quick_table(run.root, run.cfg, text, run.cfg.train.eval_episodes)
+    evaluate.write_table(run.root / "eval", "Seen split (run's final evaluation)", rows)
+    evaluate.plot_curves(run.root)
+    if run.cfg.train.gif_episodes:
+        evaluate.write_gif(run.root, run.cfg, text, run.cfg.train.gif_episodes)
+    return {r["policy"]: r["success"] for r in rows}
+
+
+# --------------------------------------------------------------------------- main
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parser().parse_args(argv)
+    try:
+        cfg, root = resolve(args)
+    except config_lib.ConfigError as e:
+        raise SystemExit(f"config error: {e}") from None
+    phases = [p.strip() for p in args.phases.split(",") if p.strip()]
+    unknown = sorted(set(phases) - set(PHASES))
+    if unknown:
+        raise SystemExit(f"unknown phase(s) {unknown}; known: {list(PHASES)}")
+    run = Run(root, cfg)
+    print(f"run {root} (preset {cfg.name}, decoder {cfg.model.decoder}, backend "
+          f"{jax.default_backend()})", flush=True)  # fmt: skip
+    text = None
+    t0 = time.time()
+    try:
+        for phase in PHASES:
+            if phase not in phases:
+                continue
+            if phase == "cotrl" and cfg.train.cotrl_steps == 0:
+                continue
+            if phase not in ("demos", "text") and text is None:
+                text = load_text(root, cfg)
+            if run.done(phase):
+                print(
+                    f"[{phase}] skipped: {root / 'phases' / (phase + '.json')} exists", flush=True
+                )
+                continue
+            p0 = time.time()
+            if phase == "demos":
+                summary = phase_demos(run, args.demos)
+            elif phase == "text":
+                summary = phase_text(run)
+            else:
+                summary = globals()[f"phase_{phase}"](run, text)
+            run.finish(phase, summary | {"seconds": round(time.time() - p0, 1)})
+    except TrainingError as e:
+        run.close()
+        raise SystemExit(f"training stopped: {e}") from None
+    run.close()
+    print(f"run {root} finished in {time.time() - t0:.0f}s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
