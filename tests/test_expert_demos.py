@@ -6,27 +6,21 @@ compiles take minutes on 2 cores.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 
 from svm_jax.config import PROPRIO_DIM, get_preset
 from svm_jax.data import demos
 from svm_jax.env import bank as bank_lib
-from svm_jax.env import tabletop
 
 FAMILIES = ("place_offset", "stack", "inside")
 EPISODES = 4
 
 
 @pytest.fixture(scope="module")
-def run():
-    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16)
-    bank = bank_lib.sample_bank(cfg, "seen", 16, seed=3, families=FAMILIES)
-    env = tabletop.TabletopEnv(cfg, "seen", bank=bank)
-    data = demos.generate(env, EPISODES, EPISODES, seed=0, steps=cfg.episode_steps, progress=False)
-    return env, data
+def run(expert_demos):
+    """conftest's 4 episodes (place_offset, stack, inside; bank seed 3), shared with test_train."""
+    return expert_demos
 
 
 def test_expert_solves_seen_pick_and_place_tasks(run):
@@ -74,3 +68,35 @@ def test_demos_round_trip_through_disk_and_loader(run, tmp_path):
 def test_load_names_the_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.npz"):
         demos.load(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def chains():
+    return bank_lib.sample_bank(get_preset("tiny").env, "long_horizon", 24, seed=2)
+
+
+def test_task_of_primitive_follows_the_specs(chains):
+    # host reference: order_by_size moves all cubes but the largest, every other task one object
+    from svm_jax.env import expert, tasks
+
+    for i, spec in enumerate(chains.specs):
+        per = [len(t.objects) - 1 if t.family == "order_by_size" else 1 for t in spec.tasks]
+        task = tasks.TaskArrays(chains.family[i], chains.a[i], chains.b[i], chains.row[i],
+                                chains.offset[i], chains.row_sign[i], chains.n_tasks[i])  # fmt: skip
+        p = 0
+        for j, n in enumerate(per):
+            for k in range(n):
+                t, first, last = expert.task_of_primitive(task, p)
+                assert (int(t), int(first), bool(last)) == (j, p - k, k == n - 1)
+                p += 1
+        assert p == int((chains.plan.kind[i] > 0).sum())
+
+
+def test_chains_put_at_most_one_object_on_a_base_or_in_a_bowl(chains):
+    for i in range(len(chains)):
+        holds: dict[int, int] = {}  # object -> what it rests on
+        for kind, obj, ref, off in zip(*(x[i] for x in chains.plan), strict=True):
+            holds.pop(int(obj), None)
+            if kind == bank_lib.PICKPLACE and np.allclose(off[:2], 0):
+                assert int(ref) not in holds.values(), chains.instructions[i]
+                holds[int(obj)] = int(ref)

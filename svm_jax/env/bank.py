@@ -172,6 +172,20 @@ def _simulate(prims, pos: np.ndarray, on: np.ndarray, cat) -> bool:
     return True
 
 
+def _one_per_base(prims) -> bool:
+    """Whether no stack or inside puts a second object on a base or into a bowl that
+    already holds one (a 10 cm bowl has no room for a mug and a cube)."""
+    support: dict[int, int] = {}
+    for kind, obj, ref, off in prims:
+        onto = kind == PICKPLACE and np.allclose(off[:2], 0)
+        if onto and ref in support.values():
+            return False
+        support.pop(obj, None)
+        if onto:
+            support[obj] = ref
+    return True
+
+
 def _layout(rng: np.random.Generator, on: np.ndarray, cat) -> np.ndarray | None:
     """Non-overlapping positions: circumscribed footprints (any yaw) + CLEARANCE apart."""
     r = np.array([o.radius for o in cat])
@@ -233,7 +247,7 @@ def sample_bank(
             continue
         tasks = spec.tasks if isinstance(spec, ChainSpec) else (spec,)
         prims = [p for t in tasks for p in _plan_atomic(t, on_slots, cat)]
-        if len(prims) > MAX_PRIMS:
+        if len(prims) > MAX_PRIMS or not _one_per_base(prims):
             continue
         on = np.zeros(k_all, bool)
         on[on_slots] = True
