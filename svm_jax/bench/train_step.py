@@ -12,6 +12,12 @@ it ``--reps`` times after one warm-up call. Prints one JSON line:
   worlds -> quantize -> summarize -> CLIPScore -> PPO epochs);
 * ``env_steps_per_step`` = B * (rollout_steps + K * T) control steps, and
   ``env_steps_per_s`` = that / step_s.
+
+A second line (``what=best_of_k``) times inference-time refinement for one
+world: ``policy_step_ms`` (one recurrent policy step, the plain controller) and
+``best_of_k_ms`` (beam search over K candidates of T steps in K MJX copies,
+summarize, CLIPScore, argmax; ``cotrl.refine``), medians of ``--reps`` calls.
+Replanning every T steps adds best_of_k_ms / T per control step.
 """
 
 from __future__ import annotations
@@ -26,11 +32,37 @@ import jax
 from flax import nnx
 
 from svm_jax import config as config_lib
-from svm_jax.agent import TextStack, instruction_table
-from svm_jax.cotrl import ppo, reward, summarizer, train_step
+from svm_jax.agent import TextStack, instruction_table, policy_actor
+from svm_jax.cotrl import ppo, refine, reward, summarizer, train_step
 from svm_jax.env import language, tabletop
 from svm_jax.models import build
 from svm_jax.text import build_encoder, train_tokenizer
+
+
+def _median_ms(fn, reps: int) -> float:
+    jax.block_until_ready(fn())  # compile / warm up
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def best_of_k_row(cfg, env, pg, pp, sg, fg, frozen, table, reps: int) -> dict:
+    """Latency of one policy step vs one best-of-K choice, for one world."""
+    state = jax.jit(env.reset)(jax.random.key(0))
+    act, carry0 = policy_actor(pg, pp, table)
+    step = jax.jit(act)
+    choose = refine.make_best_of_k(cfg, env, pg, sg, fg)
+    dec, prev = carry0
+    c = cfg.cotrl
+    return {
+        "bench": "train_step", "what": "best_of_k", "beam_width": c.beam_width,
+        "beam_horizon": c.beam_horizon, "beam_samples": c.beam_samples,
+        "policy_step_ms": round(_median_ms(lambda: step(state, carry0, jax.random.key(1)), reps), 3),
+        "best_of_k_ms": round(_median_ms(lambda: choose(pp, frozen, state, dec, prev, jax.random.key(1)), reps), 3),
+    }  # fmt: skip
 
 
 def main(argv: list[str]) -> None:
@@ -38,6 +70,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--set", nargs="*", default=[], metavar="section.field=V")
+    ap.add_argument("--no-best-of-k", action="store_true", help="skip the refinement latency")
     args = ap.parse_args(argv)
     cfg = config_lib.apply_overrides(config_lib.get_preset(args.preset), args.set)
     c = cfg.cotrl
@@ -77,3 +110,6 @@ def main(argv: list[str]) -> None:
         "env_steps_per_step": n_env, "env_steps_per_s": round(n_env / step_s, 2),
         "clip_score": float(m["clip_score"]), "device": dev.device_kind, "platform": dev.platform,
     }), flush=True)  # fmt: skip
+    if not args.no_best_of_k:
+        row = best_of_k_row(cfg, env, pg, ts.params, sg, fg, frozen, table, args.reps)
+        print(json.dumps(row | {"device": dev.device_kind, "platform": dev.platform}), flush=True)

@@ -30,8 +30,7 @@ import optax
 from flax import nnx
 
 from svm_jax.config import Config
-from svm_jax.cotrl import beam, ppo, reward, summarizer
-from svm_jax.cotrl import quantize as q
+from svm_jax.cotrl import beam, ppo, refine, reward
 from svm_jax.models.fusion import Gates
 
 
@@ -121,15 +120,10 @@ def make_steps(
 
     def score(frozen, out, goal):
         """Rewards [B, K] and their raw terms."""
-        symbols, lengths, mask = q.quantize_runs(
-            jnp.clip(out.actions, -1.0, 1.0), None, c.quant_deadband
-        )
-        flat = lambda a: a.reshape(b * k, -1)
-        toks = summarizer.summarize(
-            sum_graphdef, frozen.sum_params, flat(symbols), flat(lengths), flat(mask), c.summary_len
-        )
-        ids, smask = reward.ensure_eos(*summarizer.summary_mask(toks))
-        emb = reward.embed(phi_graphdef, frozen.phi_params, ids, smask).reshape(b, k, -1)
+        actions = out.actions.reshape(b * k, t, -1)
+        emb = refine.summary_embedding(
+            sum_graphdef, frozen.sum_params, phi_graphdef, frozen.phi_params, actions, cfg
+        ).reshape(b, k, -1)
         m = out.world.metrics
         return reward.reward(emb, goal[:, None], m["success"], m["spatial_error_cm"] / 100.0, c)
 
