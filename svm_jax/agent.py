@@ -93,3 +93,21 @@ def random_actor() -> tuple[rollout.ActFn, Any]:
         return jax.random.uniform(key, (7,), jnp.float32, -1.0, 1.0), carry
 
     return act, jnp.zeros(())
+
+
+def reference_actor(env: Any) -> tuple[rollout.ActFn, Any, Any]:
+    """The expert and the random policy in ONE actor: (act, expert carry0, random carry0).
+
+    The carry holds which of the two acts (0 = expert, 1 = random), so a rollout
+    compiled once serves both reference rows (on CPU a compile costs minutes).
+    """
+    ex_act, ex0 = expert_actor(env)
+    rand_act, _ = random_actor()
+
+    def act(state, carry, key):
+        which, es = carry
+        a_ex, es = ex_act(state, es, key)
+        a_rand, _ = rand_act(state, None, key)
+        return jnp.where(which == 0, a_ex, a_rand), (which, es)
+
+    return act, (jnp.int32(0), ex0), (jnp.int32(1), ex0)

@@ -265,31 +265,31 @@ class TrainConfig:
     Defaults are the ``tiny`` preset, sized to run end to end on 2 CPU cores.
     """
 
-    demo_episodes: int = 48
+    demo_episodes: int = 32
     """Expert episodes generated on the seen split (failed ones are kept, not trained on)."""
     demo_batch: int = 16
     """Worlds per batched expert rollout."""
-    phi_specs: int = 2048
+    phi_specs: int = 1024
     """Random task specs whose texts train phi (contrastive groups)."""
     phi_steps: int = 300
     phi_groups: int = 64
     """Groups (positives of one spec) per phi batch."""
     sum_steps: int = 300
     sum_batch: int = 32
-    bc_steps: int = 600
+    bc_steps: int = 150
     """Supervised pretraining steps (eq. 6, teacher forcing)."""
     bc_batch: int = 8
-    bc_window: int = 0
-    """Control steps per training window (0 = the whole episode: the decoder sees it from t = 0)."""
+    bc_window: int = 32
+    """Control steps per training window (0 = the whole episode, so the decoder state starts at t = 0)."""
     bc_lr: float = 1e-3
     bc_nll_weight: float = 0.1
     """Weight of the Gaussian NLL that fits log-std (mean detached; 0 = MSE only)."""
-    cotrl_steps: int = 20
+    cotrl_steps: int = 4
     """CoT-RL train steps (0 skips the phase)."""
-    eval_episodes: int = 32
+    eval_episodes: int = 16
     """Episodes per split in the run's final evaluation."""
     eval_batch: int = 16
-    ckpt_every: int = 100
+    ckpt_every: int = 50
     """Checkpoint interval in steps of the current phase (resume loses at most this many)."""
     log_every: int = 10
     """Metric rows are written every this many steps."""
@@ -356,6 +356,7 @@ PRESETS: dict[str, Config] = {
             sum_batch=128,
             bc_steps=20000,
             bc_batch=32,
+            bc_window=0,
             bc_lr=3e-4,
             cotrl_steps=2000,
             eval_episodes=256,

@@ -71,6 +71,9 @@ def run_actor(env: Any, actor: tuple, episodes: int, batch: int, seed: int, step
                           actor=actor)  # fmt: skip
 
 
+SCALARS = ("success", "spatial_error_cm", "subtasks", "n_subtasks", "bank_index")
+
+
 def _steps(env: Any, split: str) -> int:
     return env.cfg.long_horizon_steps if split == "long_horizon" else env.cfg.episode_steps
 
@@ -89,24 +92,34 @@ class Evaluator:
         seed = EVAL_SEED + self.cfg.seed
         return tabletop.make(split, cfg=self.cfg.env, seed=seed, **overrides)
 
-    def condition(self, split: str, **overrides: Any) -> dict[str, dict]:
-        """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides."""
-        from svm_jax import agent
+    def condition(self, split: str, gif: int = 0, **overrides: Any) -> dict[str, dict]:
+        """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides.
 
-        out: dict[str, dict] = {}
+        Two compiled rollouts: the policy's (rendering on) and the reference one
+        (expert and random in one program, state observations). ``gif`` > 0 keeps the
+        policy's camera frames of its first ``gif`` episodes under "frames".
+        """
+        from svm_jax import agent
+        from svm_jax.data import demos
+
         b, seed = self.cfg.train.eval_batch, self.cfg.seed
         env = self.env(split, **overrides)
         steps = _steps(env, split)
         table = agent.instruction_table(self.text, env.bank.instructions, self.cfg.text.max_len)
         runs = []
-        for g, p in self.policies:
-            runs.append(
-                run_actor(env, agent.policy_actor(g, p, table), self.episodes, b, seed, steps)
-            )
-        out["policy"] = {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}
+        for i, (g, p) in enumerate(self.policies):
+            record = gif > 0 and i == 0
+            res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
+                                 record_obs=record, progress=False,
+                                 actor=agent.policy_actor(g, p, table))  # fmt: skip
+            if record:
+                res["frames"] = res["rgb"][:gif]
+            runs.append({k: v for k, v in res.items() if k in SCALARS or k == "frames"})
+        out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}}
         plain = self.env(split, state_only=True, **overrides)
-        out["expert"] = run_actor(plain, agent.expert_actor(plain), self.episodes, b, seed, steps)
-        out["random"] = run_actor(plain, agent.random_actor(), self.episodes, b, seed, steps)
+        act, ex0, rand0 = agent.reference_actor(plain)
+        for name, c0 in (("expert", ex0), ("random", rand0)):
+            out[name] = run_actor(plain, (act, c0), self.episodes, b, seed, steps)
         return out
 
 
@@ -119,12 +132,38 @@ def _row(name: str, res: dict) -> dict:
 
 
 def quick_table(run_root: Path, cfg: Config, text: Any, episodes: int) -> list[dict]:
-    """The seen split only (the train command's last phase)."""
+    """The seen split only (the train command's last phase); also writes episodes.gif."""
     from svm_jax.runs import load_policy
 
     ev = Evaluator(cfg, text, [load_policy(run_root, cfg)], episodes)
-    res = ev.condition("seen")
+    res = ev.condition("seen", gif=cfg.train.gif_episodes)
+    if cfg.train.gif_episodes:
+        write_gif(run_root / "episodes.gif", res["policy"]["frames"])
     return [_row(n, res[n]) for n in ("policy", "expert", "random")]
+
+
+def handwritten(ev: Evaluator, path: str) -> list[dict]:
+    """Per task of a JSON-lines file (``svm_jax.env.handwritten``): success of the policy,
+    the expert and random over the episodes that drew it (resets draw tasks uniformly)."""
+    from svm_jax.env import handwritten as hw
+    from svm_jax.env import tabletop
+
+    bank = hw.bank_from_file(ev.cfg.env, "seen", path, seed=ev.cfg.seed)
+    full = tabletop.TabletopEnv(ev.cfg.env, "seen", bank=bank)
+    plain = tabletop.TabletopEnv(
+        dataclasses.replace(ev.cfg.env, obs_mode="state"), "seen", bank=bank
+    )
+    ev.env = lambda split, state_only=False, **o: plain if state_only else full
+    res = ev.condition("seen")
+    rows = []
+    for i, text in enumerate(bank.instructions):
+        r = {"task": i, "instruction": text}
+        for name in ("policy", "expert", "random"):
+            sel = res[name]["bank_index"] == i
+            r[f"{name} success %"] = fmt(res[name]["success"][sel], 100.0) if sel.any() else "-"
+            r["episodes"] = int(sel.sum())
+        rows.append(r)
+    return rows
 
 
 # --------------------------------------------------------------------------- tables
@@ -236,32 +275,16 @@ def plot_curves(run_root: Path) -> Path | None:
     return out
 
 
-def write_gif(run_root: Path, cfg: Config, text: Any, episodes: int, size: int = 128) -> Path:
-    """The policy's first ``episodes`` evaluation episodes on the seen split, from the
-    camera (the observation's RGB, upscaled), side by side -> episodes.gif."""
+def write_gif(path: Path, frames: np.ndarray, size: int = 128) -> Path:
+    """Camera frames [E, T, H, W, 3] (uint8) of E episodes, side by side, as a GIF."""
     from PIL import Image
 
-    from svm_jax import agent
-    from svm_jax.env import rollout, tabletop
-    from svm_jax.runs import load_policy
-
-    env = tabletop.make("seen", cfg=cfg.env, seed=EVAL_SEED + cfg.seed)
-    g, p = load_policy(run_root, cfg)
-    table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    act, carry0 = agent.policy_actor(g, p, table)
-    run = jax.jit(rollout.make_rollout(env, act, cfg.env.episode_steps, record_obs=True))
-    _, traj = run(
-        jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 0), episodes), carry0
-    )
-    rgb = np.asarray(jax.device_get(traj.obs.rgb))  # [E, T, H, W, 3]
-    frames = np.concatenate(list(rgb), axis=2)  # [T, H, E*W, 3]
-    frames = (np.clip(frames, 0, 1) * 255).astype(np.uint8)
-    scale = max(size // frames.shape[1], 1)
+    strip = np.concatenate(list(frames), axis=2)  # [T, H, E*W, 3]
+    scale = max(size // strip.shape[1], 1)
     imgs = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
-            for f in frames[::2]]  # fmt: skip
-    out = run_root / "episodes.gif"
-    imgs[0].save(out, save_all=True, append_images=imgs[1:], duration=80, loop=0)
-    return out
+            for f in strip[::2]]  # fmt: skip
+    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=80, loop=0)
+    return path
 
 
 # --------------------------------------------------------------------------- main
@@ -299,9 +322,12 @@ def main(argv: list[str] | None = None) -> None:
         f"# Evaluation of {root} ({ev.episodes} episodes per condition, {len(policies)} run(s))\n"
     ]
     if args.instructions:
-        from svm_jax.env.handwritten import load_instructions
+        from svm_jax.env.handwritten import TaskFileError
 
-        rows = load_instructions(args.instructions, ev)
+        try:
+            rows = handwritten(ev, args.instructions)
+        except TaskFileError as e:
+            raise SystemExit(f"evaluate: {e}") from None
         print(write_table(out / "instructions", "Hand-written instructions", rows))
         return
     tables = {"1": ("Table 1: success rate (%) and spatial error (cm)", lambda: table1(ev)),

@@ -8,8 +8,10 @@ parallel form (associative scan / full attention) over the window. The loss is
 
 The second term (its mean detached, so it does not change eq. 6's fit) sets the
 policy's log-std to the spread of its errors, which beam search samples from.
-Windows start at t = 0 when ``bc_window`` is 0 (the default): the recurrent
-state at control time then has the history it was trained with.
+With ``bc_window`` = 0 (the paper preset) each sample is a whole episode, so the
+recurrent state at control time has the history it was trained with; ``tiny``
+trains on 32-step windows (a window's decoder state starts at zero), which is
+4x cheaper per step on a CPU.
 """
 
 from __future__ import annotations

@@ -356,6 +356,9 @@ def _loop(run: Run, phase: str, total: int, state: Any, step_fn, meta_fn=None) -
         start = int(saved["step"])
         print(f"[{phase}] resumed at step {start}", flush=True)
     run.truncate(phase, start)
+    # commit every leaf to the device: a mix of committed (restored) and uncommitted
+    # (freshly initialised) leaves compiles the step a second time on its second call
+    state = jax.device_put(state, jax.devices()[0])
     bar = _progress(total, phase, initial=start)
     window: list[dict] = []
     last_ck = start or None
@@ -435,10 +438,8 @@ def phase_eval(run: Run, text) -> dict:
     from svm_jax import evaluate
 
     rows = evaluate.quick_table(run.root, run.cfg, text, run.cfg.train.eval_episodes)
-    evaluate.write_table(run.root / "eval", "Seen split (run's final evaluation)", rows)
+    evaluate.write_table(run.root / "eval", "Seen split (the run's final evaluation)", rows)
     evaluate.plot_curves(run.root)
-    if run.cfg.train.gif_episodes:
-        evaluate.write_gif(run.root, run.cfg, text, run.cfg.train.gif_episodes)
     return {r["policy"]: r["success"] for r in rows}
 
 

@@ -59,6 +59,18 @@ def expert_actor(env: tabletop.TabletopEnv) -> tuple[rollout.ActFn, expert_lib.E
     return act, expert_lib.init()
 
 
+_ROLLOUTS: dict[tuple, Any] = {}
+
+
+def _compiled(env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_obs: bool):
+    """One jitted rollout per (env, actor function, steps, record_obs): calls with the same
+    actor and another initial carry reuse the compiled program."""
+    key = (id(env), id(act), steps, record_obs)
+    if key not in _ROLLOUTS:
+        _ROLLOUTS[key] = (env, act, jax.jit(rollout.make_rollout(env, act, steps, record_obs)))
+    return _ROLLOUTS[key][2]
+
+
 def generate(
     env: tabletop.TabletopEnv,
     episodes: int,
@@ -78,7 +90,7 @@ def generate(
     ``on_chunk(i, arrays)``) are kept and generation goes on after them.
     """
     act, carry0 = actor or expert_actor(env)
-    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs))
+    run = _compiled(env, act, steps, record_obs)
     done_chunks = list(done_chunks or [])
     chunks: dict[str, list[np.ndarray]] = defaultdict(list)
     for c in done_chunks:
