@@ -41,11 +41,15 @@ class PhaseCheckpoints:
         meta = self.best.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         return meta.get("score")
 
-    def save(self, step: int, tree: Any, meta: dict, score: float | None = None) -> bool:
-        """Save as latest; also as best when ``score`` (lower is better) improves. Returns that."""
+    def save(self, step: int, tree: dict[str, Any], meta: dict, score: float | None = None) -> bool:
+        """Save as latest; also as best when ``score`` (lower is better) improves. Returns that.
+
+        ``tree``: a dict of pytrees (e.g. params, opt); each is its own orbax item, so
+        a reader may restore some of them (the policy's params without its optimizer).
+        """
         tree = jax.device_get(tree)
         args = lambda m: ocp.args.Composite(
-            state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(m)
+            meta=ocp.args.JsonSave(m), **{k: ocp.args.StandardSave(v) for k, v in tree.items()}
         )
         self.latest.save(step, args=args(meta), force=True)
         improved = score is not None and (self._best_score is None or score < self._best_score)
@@ -57,22 +61,21 @@ class PhaseCheckpoints:
     def latest_step(self) -> int | None:
         return self.latest.latest_step()
 
-    def restore(self, target: Any, which: str = "latest") -> tuple[Any, dict]:
-        """The saved tree (shaped like ``target``) and its JSON dict."""
+    def restore(self, target: dict[str, Any], which: str = "latest") -> tuple[dict, dict]:
+        """The saved items named by ``target``'s keys (each shaped like its value) and the
+        JSON dict. Items saved but not asked for are not read."""
         mgr = {"latest": self.latest, "best": self.best}[which]
         step = mgr.latest_step()
         if step is None:
             raise CheckpointError(f"no {which} checkpoint under {self.root}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+        items = {
+            k: ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, v))
+            for k, v in target.items()
+        }
         try:
-            out = mgr.restore(
-                step,
-                args=ocp.args.Composite(
-                    state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
-                ),
-            )
-        except (ValueError, KeyError, TypeError) as e:
+            out = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore(), **items))
+        except (ValueError, KeyError, TypeError, FileNotFoundError) as e:
             raise CheckpointError(
                 f"checkpoint {self.root / which / str(step)} does not match the config's model: {e}"
             ) from e
-        return out.state, out.meta
+        return {k: out[k] for k in target}, out.meta

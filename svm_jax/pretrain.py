@@ -76,10 +76,17 @@ def bc_loss(
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """AdamW at train.bc_lr with global-norm clipping (cotrl.max_grad_norm)."""
+    """AdamW at train.bc_lr with global-norm clipping (cotrl.max_grad_norm).
+
+    The learning rate lives in the optimizer state (``inject_hyperparams``), not
+    in the compiled program: runs that differ only in it share one executable
+    (and a persistent compilation cache entry).
+    """
     return optax.chain(
         optax.clip_by_global_norm(cfg.cotrl.max_grad_norm),
-        optax.adamw(cfg.train.bc_lr, weight_decay=cfg.cotrl.weight_decay),
+        optax.inject_hyperparams(optax.adamw)(
+            learning_rate=cfg.train.bc_lr, weight_decay=cfg.cotrl.weight_decay
+        ),
     )
 
 

@@ -8,7 +8,6 @@ the missing file or phase.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from flax import nnx
 
@@ -43,8 +42,8 @@ def load_summarizer(run_root: Path, cfg: Config):
     g, s = nnx.split(sm.build(cfg, nnx.Rngs(0)))
     if not (Path(run_root) / "ckpt" / "summarizer" / "latest").exists():
         raise TrainingError(f"{run_root}: no summarizer checkpoint: run the summarizer phase first")
-    state, _ = PhaseCheckpoints(run_root / "ckpt" / "summarizer").restore(s)
-    return g, state
+    state, _ = PhaseCheckpoints(run_root / "ckpt" / "summarizer").restore({"params": s})
+    return g, state["params"]
 
 
 def load_policy(
@@ -64,19 +63,6 @@ def load_policy(
             continue
         ck = PhaseCheckpoints(Path(run_root) / "ckpt" / phase)
         if ck.latest_step() is not None:
-            if phase == "cotrl":
-                from svm_jax.cotrl import ppo, train_step
-
-                tx = ppo.make_optimizer(cfg.cotrl)
-                target = train_step.init_train_state(params, tx)._asdict()
-                state, _ = ck.restore(target, which)
-                return g, state["params"]
-            state, _ = ck.restore({"params": params, "opt": _bc_opt(cfg, params)}, which)
+            state, _ = ck.restore({"params": params}, which)
             return g, state["params"]
     raise TrainingError(f"{run_root}: no policy checkpoint under ckpt/{{{','.join(phases)}}}")
-
-
-def _bc_opt(cfg: Config, params: nnx.State) -> Any:
-    from svm_jax import pretrain
-
-    return pretrain.make_optimizer(cfg).init(params)

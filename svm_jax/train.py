@@ -324,7 +324,9 @@ def phase_summarizer(run: Run, text) -> dict:
         if (i + 1) % t.log_every == 0:
             run.log("summarizer", i + 1, h)
     _check_finite("summarizer", len(hist), hist[-1], None)
-    PhaseCheckpoints(run.root / "ckpt" / "summarizer").save(len(hist), nnx.state(model), {})
+    PhaseCheckpoints(run.root / "ckpt" / "summarizer").save(
+        len(hist), {"params": nnx.state(model)}, {}
+    )
     return {"loss": hist[-1]["loss"], "pairs": int(data.symbols.shape[0])}
 
 

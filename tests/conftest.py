@@ -52,9 +52,9 @@ def full_precision_matmuls():
 
 
 @pytest.fixture(scope="session")
-def expert_demo_dir(tmp_path_factory):
-    """4 expert episodes (seen split, pick-and-place families, rendering on) saved in
-    the ``svm_jax.data.demos`` format: the demonstrations the training tests read."""
+def expert_demos():
+    """(env, arrays) of 4 expert episodes: seen split, pick-and-place families, rendering
+    on. One compiled rollout (minutes on 2 cores) serves the expert and training tests."""
     import dataclasses
 
     from svm_jax.config import get_preset
@@ -66,7 +66,15 @@ def expert_demo_dir(tmp_path_factory):
     families = ("place_offset", "stack", "inside")
     bank = bank_lib.sample_bank(cfg, "seen", 16, seed=3, families=families)
     env = tabletop.TabletopEnv(cfg, "seen", bank=bank)
-    data = demos.generate(env, 4, 4, seed=0, steps=cfg.episode_steps, progress=False)
+    return env, demos.generate(env, 4, 4, seed=0, steps=cfg.episode_steps, progress=False)
+
+
+@pytest.fixture(scope="session")
+def expert_demo_dir(tmp_path_factory, expert_demos):
+    """``expert_demos`` saved in the ``svm_jax.data.demos`` format."""
+    from svm_jax.data import demos
+
+    env, data = expert_demos
     out = tmp_path_factory.mktemp("demos")
     demos.save(out, data, env, {"split": "seen", "preset": "tiny", "seed": 0})
     return out

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 
@@ -19,7 +21,6 @@ SMALL = [
     "--train.bc_batch", "2", "--train.bc_steps", "4", "--train.ckpt_every", "2",
     "--train.log_every", "1", "--env.task_bank_size", "16",
 ]  # fmt: skip
-PHASES = ["--phases", "demos,text,summarizer,pretrain"]
 
 
 def test_overrides_are_typed_and_bad_ones_name_the_field():
@@ -67,32 +68,58 @@ def _rows(run, phase):
     return [json.loads(x) for x in lines if json.loads(x)["phase"] == phase]
 
 
-def test_resume_after_kill_9_matches_an_uninterrupted_run(tmp_path, expert_demo_dir):
-    a, b = tmp_path / "a", tmp_path / "b"
-    common = [*SMALL, *PHASES, "--demos", str(expert_demo_dir)]
-    ra = _train(["--run", str(a), *common])
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory, expert_demo_dir):
+    """A run with demos, text and summarizer done (the phases before pretraining)."""
+    run = tmp_path_factory.mktemp("runs") / "prepared"
+    train.main(["--run", str(run), *SMALL, "--phases", "demos,text,summarizer",
+                "--demos", str(expert_demo_dir)])  # fmt: skip
+    return run
+
+
+def _copy(prepared, dest, **train_fields):
+    shutil.copytree(prepared, dest)
+    if train_fields:  # edit the run's config (what --resume reads)
+        cfg = json.loads((dest / "config.json").read_text())
+        cfg["train"] |= train_fields
+        (dest / "config.json").write_text(json.dumps(cfg))
+    return dest
+
+
+PRETRAIN = ["--phases", "pretrain"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One persistent XLA cache for this module's training processes: later ones load
+    the executables the first compiled (a compile costs a minute or more on 2 cores)."""
+    return {"JAX_COMPILATION_CACHE_DIR": str(tmp_path_factory.mktemp("xla")),
+            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}  # fmt: skip
+
+
+def test_resume_after_kill_9_matches_an_uninterrupted_run(tmp_path, prepared, cache):
+    a, b = _copy(prepared, tmp_path / "a"), _copy(prepared, tmp_path / "b")
+    ra = _train(["--resume", str(a), *PRETRAIN], cache)  # uninterrupted
     assert ra.returncode == 0, ra.stderr[-3000:]
-    rb = _train(["--run", str(b), *common], {"SVM_JAX_KILL_AT": "pretrain:2"})
+    rb = _train(["--resume", str(b), *PRETRAIN], cache | {"SVM_JAX_KILL_AT": "pretrain:2"})
     assert rb.returncode == -9, (rb.returncode, rb.stderr[-2000:])
     assert not (b / "phases" / "pretrain.json").exists()
     assert [r["step"] for r in _rows(b, "pretrain")] == [1, 2]
-    rc = _train(["--resume", str(b)])
+    rc = _train(["--resume", str(b), *PRETRAIN], cache)
     assert rc.returncode == 0, rc.stderr[-3000:]
     assert "resumed at step 2" in rc.stdout
-    assert "[demos] skipped" in rc.stdout and "[summarizer] skipped" in rc.stdout
     ma, mb = _rows(a, "pretrain"), _rows(b, "pretrain")
     assert [r["step"] for r in mb] == [1, 2, 3, 4]
     for x, y in zip(ma, mb, strict=True):  # CPU: bitwise the same computation
         assert x == y, (x, y)
 
 
-def test_nan_loss_stops_naming_phase_and_step_and_keeps_the_checkpoint(tmp_path, expert_demo_dir):
-    run = tmp_path / "nan"
-    args = [*SMALL, *PHASES, "--demos", str(expert_demo_dir), "--train.ckpt_every", "1"]
-    r = _train(["--run", str(run), *args, "--train.bc_lr", "1e30"])
-    assert r.returncode != 0
-    assert "training stopped: pretrain step" in r.stderr and "non-finite" in r.stderr
+def test_nan_loss_stops_naming_phase_and_step_and_keeps_the_checkpoint(tmp_path, prepared, cache):
+    run = _copy(prepared, tmp_path / "nan", bc_lr=1e30, ckpt_every=1)
+    r = _train(["--resume", str(run), *PRETRAIN], cache)
+    assert r.returncode == 1, (r.returncode, r.stderr[-2000:])
+    assert re.search(r"training stopped: pretrain step \d+: non-finite", r.stderr), r.stderr[-2000:]
     assert "last good checkpoint is step" in r.stderr
-    latest = list((run / "ckpt" / "pretrain" / "latest").iterdir())
-    assert latest, "the last good checkpoint was removed"
+    assert list((run / "ckpt" / "pretrain" / "latest").iterdir()), "the checkpoint was removed"
     assert not (run / "phases" / "pretrain.json").exists()
+    assert (run / "phases" / "summarizer.json").exists()  # earlier phases keep their outputs
