@@ -30,7 +30,6 @@ PAD_HALF = 0.02
 """Half height of the finger pads: the grip site may not go lower than this."""
 MIN_GRIP_Z = PAD_HALF + 0.004
 THIN_GRIP_Z = PAD_HALF - 0.001
-PUSH_Z = PAD_HALF + 0.002
 CLEAR_Z = 0.12
 FINGER_REACH = 0.045
 """Distance from the grip centre to an open finger pad's centre."""
@@ -160,7 +159,7 @@ class Expert:
         u = u / (jnp.linalg.norm(u) + 1e-9)
         rear = self._rear(obj, rot_o, u)  # a spoon across the push line is 1 cm deep, not 7.5
         push_tgt = pr[:2] - u * (hw[obj] + hw[ref] + 0.01)
-        push_z = PUSH_Z  # low for every object: a can pushed at mid-height tips (friction 1)
+        push_z = MIN_GRIP_Z + 0.0 * hh[obj]  # low: a can pushed at mid-height tips (friction 1)
         behind = po[:2] - u * (rear + 0.05)
         comp = g[:2] + (tgt - po[:2])  # hand xy that puts the held object over the target
         place_gz = g[2] + (off[2] - po[2]) + 0.004
@@ -186,7 +185,6 @@ class Expert:
             (xyz(hold, carry_z), 1.0, ep.target_rot, (g[2] > carry_z - 0.03) | (t > 25)),
         ]
         ahead = po[:2] + u * 0.025 - u * (rear + 0.012)
-        back = po[:2] - u * (rear + 0.04)
         # pushing goes astray when the hand leaves the line behind the object: stop,
         # lift and approach again (a new stroke) rather than drag the object sideways
         rel = g[:2] - po[:2]
@@ -198,12 +196,10 @@ class Expert:
             (xyz(behind, high), -1.0, rot_push, near(g, xyz(behind, high), 0.015) | (t > 60)),
             (xyz(behind, push_z), -1.0, rot_push, near(g, xyz(behind, push_z), 0.01) | (t > 30)),
             (xyz(ahead, push_z), -1.0, rot_push, reached | ((t > 3) & astray) | (t > 90)),
-            # back off before lifting: a mug leaning on the pads was flipped by a straight lift
-            (xyz(back, push_z), -1.0, rot_push, near(g[:2], back, 0.01) | (t > 8)),
             (xyz(hold, high), -1.0, rot_push, (g[2] > high - 0.03) | (t > 25)),
         ]
         pu = pu + [pu[-1]] * (len(pp) - len(pu))
-        n_phases = jnp.where(kind == bank_lib.PUSH, 5, len(pp))
+        n_phases = jnp.where(kind == bank_lib.PUSH, 4, len(pp))
         ph = jnp.minimum(es.phase, len(pp) - 1)
         sel = lambda i: jax.tree.map(
             lambda a, b: jnp.where(kind == bank_lib.PUSH, b, a), pp[i], pu[i]
@@ -213,9 +209,7 @@ class Expert:
         idle = kind == 0
         wp = jnp.where(idle, xyz(hold, 0.2), wp)
         grip = jnp.where(idle, 1.0, grip)
-        # pushing: slow, except broad flat objects (plate, bowl), which cannot tip
-        push_speed = jnp.where(hw[obj] > 0.05, 0.5, 0.3)
-        speed = jnp.where((kind == bank_lib.PUSH) & (ph == 2), push_speed, 1.0)
+        speed = jnp.where((kind == bank_lib.PUSH) & (ph == 2), 0.3, 1.0)
         held = (kind == bank_lib.PICKPLACE) & (ph >= 3) & (ph <= 5)
         speed = jnp.where(held & (self.sym[obj] == LONG), 0.5, speed)
         dpos = jnp.clip((wp - ep.target_pos) / tabletop.MAX_DPOS, -speed, speed)
