@@ -271,7 +271,7 @@ class TrainConfig:
     """Worlds per batched expert rollout."""
     phi_specs: int = 1024
     """Random task specs whose texts train phi (contrastive groups)."""
-    phi_steps: int = 300
+    phi_steps: int = 150
     phi_groups: int = 64
     """Groups (positives of one spec) per phi batch."""
     sum_steps: int = 300
