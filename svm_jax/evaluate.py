@@ -84,9 +84,14 @@ class Evaluator:
     def __init__(self, cfg: Config, text: Any, policies: list[tuple[Any, Any]], episodes: int):
         self.cfg, self.text, self.policies, self.episodes = cfg, text, policies, episodes
 
+    fixed: tuple[Any, Any] | None = None
+    """(full, state-only) envs to use for every condition instead of sampled banks."""
+
     def env(self, split: str, state_only: bool = False, **overrides: Any):
         from svm_jax.env import tabletop
 
+        if self.fixed is not None:
+            return self.fixed[1] if state_only else self.fixed[0]
         if state_only:
             overrides["obs_mode"] = "state"
         seed = EVAL_SEED + self.cfg.seed
@@ -153,7 +158,7 @@ def handwritten(ev: Evaluator, path: str) -> list[dict]:
     plain = tabletop.TabletopEnv(
         dataclasses.replace(ev.cfg.env, obs_mode="state"), "seen", bank=bank
     )
-    ev.env = lambda split, state_only=False, **o: plain if state_only else full
+    ev.fixed = (full, plain)
     res = ev.condition("seen")
     rows = []
     for i, text in enumerate(bank.instructions):

@@ -58,9 +58,8 @@ PHASES = ("demos", "text", "summarizer", "pretrain", "cotrl", "eval")
 def field_docs() -> dict[str, str]:
     """ "section.field" -> the docstring under the field in config.py (first line)."""
     tree = ast.parse(inspect.getsource(config_lib))
-    sections = {f.type if isinstance(f.type, str) else f.type.__name__: f.name
-                for f in dataclasses.fields(Config) if dataclasses.is_dataclass(f.type) or
-                isinstance(f.type, str) and f.type.endswith("Config")}  # fmt: skip
+    kinds = {f.name: config_lib.field_type(f.name) for f in dataclasses.fields(Config)}
+    sections = {k.__name__: name for name, k in kinds.items() if dataclasses.is_dataclass(k)}
     docs: dict[str, str] = {}
     for node in tree.body:
         if not isinstance(node, ast.ClassDef) or node.name not in sections:

@@ -245,23 +245,43 @@ def sample_bank(
             validate(spec, sub)
         except (ValueError, language.LanguageError):
             continue
-        tasks = spec.tasks if isinstance(spec, ChainSpec) else (spec,)
-        prims = [p for t in tasks for p in _plan_atomic(t, on_slots, cat)]
-        if len(prims) > MAX_PRIMS or not _one_per_base(prims):
-            continue
-        on = np.zeros(k_all, bool)
-        on[on_slots] = True
-        for _ in range(20):
-            pos = _layout(rng, on, cat)
-            if pos is not None and _simulate(prims, pos, on, cat):
-                break
-        else:
-            continue
-        text = language.instruction(spec, sub, style=style, rng=prng)
-        rows.append(dict(on=on, pos=pos, descs=descs, spec=_to_catalogue(spec, on_slots),
-                         tasks=[_task_row(t, on_slots, cat) for t in tasks], prims=prims,
-                         text=text, yaw=rng.uniform(-np.pi, np.pi, k_all)))  # fmt: skip
+        row = plan_row(rng, spec, on_slots, descs, cat,
+                       lambda spec=spec, sub=sub: language.instruction(spec, sub, style=style, rng=prng))  # fmt: skip
+        if row is not None:
+            rows.append(row)
     return _stack(rows, cfg, tokenize, k_all)
+
+
+def plan_row(
+    rng: np.random.Generator,
+    spec: TaskSpec | ChainSpec,
+    on_slots: list[int],
+    descs: tuple[ObjectDesc, ...],
+    cat: tuple[scene.ObjectType, ...],
+    text: Callable[[], str],
+    tries: int = 20,
+) -> dict | None:
+    """One bank entry for ``spec`` (slots index the on-table objects ``on_slots``):
+    the expert's plan, a layout on which it is feasible, the instruction ``text()``.
+
+    None when the plan is too long for the bank's arrays, puts two objects on one
+    base or bowl, or no feasible layout is found in ``tries`` draws.
+    """
+    tasks = spec.tasks if isinstance(spec, ChainSpec) else (spec,)
+    prims = [p for t in tasks for p in _plan_atomic(t, on_slots, cat)]
+    if len(prims) > MAX_PRIMS or not _one_per_base(prims):
+        return None
+    on = np.zeros(len(cat), bool)
+    on[on_slots] = True
+    for _ in range(tries):
+        pos = _layout(rng, on, cat)
+        if pos is not None and _simulate(prims, pos, on, cat):
+            break
+    else:
+        return None
+    return dict(on=on, pos=pos, descs=descs, spec=_to_catalogue(spec, on_slots),
+                tasks=[_task_row(t, on_slots, cat) for t in tasks], prims=prims,
+                text=text(), yaw=rng.uniform(-np.pi, np.pi, len(cat)))  # fmt: skip
 
 
 def _to_catalogue(spec, on_slots):

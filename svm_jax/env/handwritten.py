@@ -27,7 +27,7 @@ import numpy as np
 from svm_jax.config import EnvConfig
 from svm_jax.env import bank as bank_lib
 from svm_jax.env import scene as scene_lib
-from svm_jax.env.spec import SEEN_COLORS, ChainSpec, ObjectDesc, SpecError, spec_from_json, validate
+from svm_jax.env.spec import SEEN_COLORS, ObjectDesc, SpecError, spec_from_json, validate
 
 
 class TaskFileError(ValueError):
@@ -84,20 +84,11 @@ def bank_from_file(cfg: EnvConfig, split: str, path: str | Path, seed: int = 0) 
         descs = [ObjectDesc(SEEN_COLORS[0], c.shape, c.size) for c in cat]  # parked
         for k, o in zip(slots, scene, strict=True):
             descs[k] = o
-        on = np.zeros(len(cat), bool)
-        on[slots] = True
-        cspec = bank_lib._to_catalogue(spec, slots)
-        s_tasks = spec.tasks if isinstance(spec, ChainSpec) else (spec,)
-        prims = [q for t in s_tasks for q in bank_lib._plan_atomic(t, slots, cat)]
-        for _ in range(50):
-            pos = bank_lib._layout(rng, on, cat)
-            if pos is not None and bank_lib._simulate(prims, pos, on, cat):
-                break
-        else:
-            raise TaskFileError(f"{where}: no feasible layout found for this task in 50 tries")
-        rows.append(dict(on=on, pos=pos, descs=tuple(descs), spec=cspec, prims=prims, text=text,
-                         tasks=[bank_lib._task_row(t, slots, cat) for t in s_tasks],
-                         yaw=rng.uniform(-np.pi, np.pi, len(cat))))  # fmt: skip
+        row = bank_lib.plan_row(rng, spec, slots, tuple(descs), cat, lambda text=text: text, 50)
+        if row is None:
+            raise TaskFileError(f"{where}: the expert's plan is too long, puts two objects on "
+                                "one base or bowl, or has no feasible layout in 50 tries")  # fmt: skip
+        rows.append(row)
     try:
         return bank_lib._stack(rows, cfg, None, len(cat))
     except SpecError as e:
