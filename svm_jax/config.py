@@ -242,6 +242,10 @@ class CotrlConfig:
     """T control steps per candidate."""
     beam_samples: int = 4
     """Actions sampled per candidate per depth before the top-K."""
+    min_log_std: float = -1.6
+    """Exploration floor of the policy's log-std in beam search and PPO re-scoring
+    (std >= 0.2 in normalised action units; ``beam.floor_log_std``). A behaviour-cloned
+    head ends near log-std -3, where one AdamW step at 3e-4 already clips every ratio."""
     num_envs: int = 2
     """B worlds per CoT-RL train step (each proposes K candidates)."""
     rollout_steps: int = 4

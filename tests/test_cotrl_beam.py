@@ -93,6 +93,31 @@ def test_sequence_log_prob_rescoring_matches_the_search():
     np.testing.assert_allclose(ent, out.entropies, rtol=1e-5)
 
 
+def test_log_std_floor_is_searched_and_rescored():
+    """A floor above the head's log-std (-0.5 at init) sets every step's std; the
+    re-scoring with the same floor reproduces the search's log-probs exactly."""
+    graphdef, params, obs, tokens, mask = _setup()
+    floor = 0.0
+
+    @jax.jit
+    def fn(key):
+        out = beam.beam_search(
+            graphdef, params, key, obs, tokens, mask, Gates.make(),
+            width=K, horizon=T, samples=S, min_log_std=floor,
+        )  # fmt: skip
+        return out, beam.sequence_log_prob(
+            graphdef, params, out.obs, out.actions, tokens, mask, Gates.make(), min_log_std=floor
+        )
+
+    out, (logp, _, ent) = fn(jax.random.key(0))
+    np.testing.assert_allclose(out.entropies, 7 * 0.5 * np.log(2 * np.pi * np.e), rtol=1e-5)
+    np.testing.assert_allclose(ent, out.entropies, rtol=1e-5)
+    np.testing.assert_allclose(logp, out.log_probs, rtol=1e-4, atol=1e-4)
+    free = _search()[0]  # same key, no floor: the floor widened the samples
+    spread = lambda o: float(np.std(np.asarray(o.actions[1:] - o.actions[0])))
+    assert spread(out) > 1.2 * spread(free)
+
+
 def test_keys_change_samples_not_the_greedy_beam():
     out, other, _, _ = _search()
     np.testing.assert_allclose(other.actions[0], out.actions[0], rtol=1e-6)

@@ -83,6 +83,17 @@ def expand(key: jax.Array, mean: jax.Array, log_std: jax.Array, samples: int, in
     return actions, gaussian_log_prob(mean, log_std, actions)
 
 
+def floor_log_std(log_std: jax.Array, min_log_std: float | None) -> jax.Array:
+    """The exploration policy's log-std: max(log_std, min_log_std) (None = unchanged).
+
+    A behaviour-cloned head can be very sharp (log-std ~ -3 after pretraining);
+    searching and updating with a floor keeps candidates distinct and PPO's
+    ratios near 1 after an AdamW step. The floor is part of the policy that
+    samples and is re-scored, so the surrogate stays on-policy.
+    """
+    return log_std if min_log_std is None else jnp.maximum(log_std, min_log_std)
+
+
 def _take(tree: Any, idx: jax.Array) -> Any:
     return jax.tree.map(lambda a: jnp.take(a, idx, axis=0), tree)
 
@@ -103,6 +114,7 @@ def _search(
     carry: Any,
     prev_action: jax.Array,
     include_mean: bool,
+    min_log_std: float | None,
 ) -> BeamOut:
     """The beam loop shared by both worlds; world leaves have a leading K axis."""
     if samples < width:
@@ -118,8 +130,9 @@ def _search(
         obs = observe(world)
         x = policy.encode(obs, tt, tm, gates, prev)
         carry, out = policy.step(carry, x)
+        log_std = floor_log_std(out.log_std, min_log_std)
         acts, logp = jax.vmap(expand, in_axes=(0, 0, 0, None, None))(
-            jax.random.split(key, k), out.mean, out.log_std, samples, include_mean
+            jax.random.split(key, k), out.mean, log_std, samples, include_mean
         )  # [K, S, 7], [K, S]
         total = score[:, None] + logp
         total = jnp.where((d == 0) & (jnp.arange(k) > 0)[:, None], -jnp.inf, total)
@@ -130,7 +143,7 @@ def _search(
             action,
             logp[parent, child],
             out.value[parent],
-            entropy(out.log_std)[parent],
+            entropy(log_std)[parent],
             _take(obs, parent),
         )
         hist = jax.tree.map(lambda h, r: h.at[:, d].set(r), _take(hist, parent), rec)
@@ -180,6 +193,7 @@ def beam_search(
     carry: Any = None,
     prev_action: jax.Array | None = None,
     include_mean: bool = True,
+    min_log_std: float | None = None,
 ) -> BeamOut:
     """Beam search in the policy's imagination (the observation stays O_t).
 
@@ -192,6 +206,7 @@ def beam_search(
       width, horizon, samples: K, T, S (static).
       carry: the decoder carry of ONE stream ([1, ...] leaves, ``init_carry(1)``);
         None = a fresh one. prev_action: [7] (None = zeros).
+      min_log_std: exploration floor of the log-std (``floor_log_std``); None = none.
 
     Returns:
       BeamOut with K candidates (best first); world = the fixed observation [K, ...].
@@ -200,7 +215,7 @@ def beam_search(
     world = _broadcast(policy_obs(obs), width)
     return _search(
         graphdef, params, key, world, lambda w: w, lambda w, a: w, text_tokens, text_mask,
-        gates, width, horizon, samples, carry, prev, include_mean,
+        gates, width, horizon, samples, carry, prev, include_mean, min_log_std,
     )  # fmt: skip
 
 
@@ -220,6 +235,7 @@ def beam_search_env(
     carry: Any = None,
     prev_action: jax.Array | None = None,
     include_mean: bool = True,
+    min_log_std: float | None = None,
 ) -> BeamOut:
     """Beam search whose candidates run in K batched MJX worlds (real physics).
 
@@ -233,7 +249,7 @@ def beam_search_env(
     advance = jax.vmap(env.step)
     return _search(
         graphdef, params, key, world, observe, advance, text_tokens, text_mask,
-        gates, width, horizon, samples, carry, prev, include_mean,
+        gates, width, horizon, samples, carry, prev, include_mean, min_log_std,
     )  # fmt: skip
 
 
@@ -247,11 +263,13 @@ def sequence_log_prob(
     gates: Gates,
     carry: Any = None,
     prev_action: jax.Array | None = None,
+    min_log_std: float | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Re-score K action sequences with the recurrent policy (teacher forcing).
 
     obs: PolicyObs [K, T, ...] (BeamOut.obs); actions [K, T, 7]; text as in
-    ``beam_search``; carry: ONE stream's carry ([1, ...]) or None; prev_action [7].
+    ``beam_search``; carry: ONE stream's carry ([1, ...]) or None; prev_action [7];
+    min_log_std: the floor the search used.
     Returns log_probs, values, entropies [K, T] (differentiable in params).
     """
     k, t = actions.shape[:2]
@@ -267,7 +285,8 @@ def sequence_log_prob(
         o, a = xs
         policy = nnx.merge(graphdef, params)
         carry, out = policy.step(carry, policy.encode(o, tt, tm, gates, prev))
-        rec = (gaussian_log_prob(out.mean, out.log_std, a), out.value, entropy(out.log_std))
+        log_std = floor_log_std(out.log_std, min_log_std)
+        rec = (gaussian_log_prob(out.mean, log_std, a), out.value, entropy(log_std))
         return (carry, a), rec
 
     time_major = lambda x: jnp.swapaxes(x, 0, 1)

@@ -67,7 +67,7 @@ def make_best_of_k(
         out = beam.beam_search_env(
             policy_graphdef, params, key, env, state, frozen.text_tokens[i], frozen.text_mask[i],
             gates, width=c.beam_width, horizon=c.beam_horizon, samples=c.beam_samples,
-            carry=carry, prev_action=prev_action,
+            carry=carry, prev_action=prev_action, min_log_std=c.min_log_std,
         )  # fmt: skip
         emb = summary_embedding(sum_graphdef, frozen.sum_params, phi_graphdef, frozen.phi_params,
                                 out.actions, cfg)  # fmt: skip

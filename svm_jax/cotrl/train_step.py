@@ -114,7 +114,7 @@ def make_steps(
         one = lambda kk, s, x, m, cr, p: beam.beam_search_env(
             policy_graphdef, params, kk, env, s, x, m, gates,
             width=k, horizon=t, samples=c.beam_samples,
-            carry=jax.tree.map(lambda a: a[None], cr), prev_action=p,
+            carry=jax.tree.map(lambda a: a[None], cr), prev_action=p, min_log_std=c.min_log_std,
         )  # fmt: skip
         return jax.vmap(one)(jax.random.split(key, b), states, tt, tm, carry, prev)
 
@@ -140,8 +140,9 @@ def make_steps(
 
     def loss_fn(params, out, adv, ret, tt, tm, carry, prev):
         one = lambda o, a, x, m, cr, p: beam.sequence_log_prob(
-            policy_graphdef, params, o, a, x, m, gates, jax.tree.map(lambda v: v[None], cr), p
-        )
+            policy_graphdef, params, o, a, x, m, gates, jax.tree.map(lambda v: v[None], cr), p,
+            c.min_log_std,
+        )  # fmt: skip
         logp, value, ent = jax.vmap(one)(out.obs, out.actions, tt, tm, carry, prev)
         terms = ppo.PPOTerms(
             logp, out.log_probs, ppo.normalize_advantages(adv), value, ret, ent, jnp.ones_like(logp)
