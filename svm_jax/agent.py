@@ -12,6 +12,7 @@ once per instruction, not once per control step.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -64,12 +65,24 @@ def policy_actor(
     """The policy in its recurrent mode (Mamba state / KV cache carried, O(1) per step).
 
     Deterministic actors take the Gaussian mean; ``stochastic`` samples N(mean, std).
-    The carry is (decoder carry [1, ...], previous action [7]).
+    The carry is ((params, table, gates), decoder carry [1, ...], previous action [7]):
+    parameters and the instruction table are inputs of the compiled rollout, not
+    constants, and the act function is one per (graphdef, stochastic), so another
+    checkpoint (a pooled seed) or another bank's table reuses the compiled program.
     """
     gates = Gates.make() if gates is None else gates
+    carry0 = (
+        (params, table, gates),
+        nnx.merge(graphdef, params).init_carry(1),
+        jnp.zeros((7,), jnp.float32),
+    )
+    return _policy_act(graphdef, stochastic), carry0
 
+
+@functools.cache
+def _policy_act(graphdef: nnx.GraphDef, stochastic: bool) -> rollout.ActFn:
     def act(state, carry, key):
-        dec, prev = carry
+        (params, table, gates), dec, prev = carry
         policy = nnx.merge(graphdef, params)
         i = state.info["ep"].index
         obs = jax.tree.map(lambda a: a[None], beam.policy_obs(state.obs))
@@ -79,10 +92,9 @@ def policy_actor(
         if stochastic:
             a = a + jnp.exp(out.log_std[0]) * jax.random.normal(key, a.shape, a.dtype)
         a = jnp.clip(a, -1.0, 1.0)
-        return a, (dec, a)
+        return a, ((params, table, gates), dec, a)
 
-    carry0 = (nnx.merge(graphdef, params).init_carry(1), jnp.zeros((7,), jnp.float32))
-    return act, carry0
+    return act
 
 
 def random_actor() -> tuple[rollout.ActFn, Any]:

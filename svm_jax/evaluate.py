@@ -62,13 +62,15 @@ def fmt(x: np.ndarray, scale: float = 1.0, digits: int = 1) -> str:
 # --------------------------------------------------------------------------- rollouts
 
 
-def run_actor(env: Any, actor: tuple, episodes: int, batch: int, seed: int, steps: int) -> dict:
+def run_actor(
+    env: Any, actor: tuple, episodes: int, batch: int, seed: int, steps: int, variant: Any = None
+) -> dict:
     """Per-episode success, spatial_error_cm, subtasks, n_subtasks, bank_index (numpy)."""
     from svm_jax.data import demos
 
     batch = min(batch, episodes)
     return demos.generate(env, episodes, batch, seed, steps, record_obs=False, progress=False,
-                          actor=actor)  # fmt: skip
+                          actor=actor, variant=variant)  # fmt: skip
 
 
 SCALARS = ("success", "spatial_error_cm", "subtasks", "n_subtasks", "bank_index")
@@ -79,52 +81,67 @@ def _steps(env: Any, split: str) -> int:
 
 
 class Evaluator:
-    """Rolls the run's policy, the expert and a random policy out under conditions."""
+    """Rolls the run's policy, the expert and a random policy out under conditions.
+
+    Per split there are two compiled rollouts, the policy's (rendering on) and the
+    reference one (expert and random in one program, state observations); the
+    conditions of a split (distractors, depth noise, paraphrases) are
+    ``tabletop.Variant`` inputs of those programs, and checkpoints and instruction
+    tables are inputs of the policy's, so nothing recompiles between conditions
+    or pooled seeds.
+    """
 
     def __init__(self, cfg: Config, text: Any, policies: list[tuple[Any, Any]], episodes: int):
         self.cfg, self.text, self.policies, self.episodes = cfg, text, policies, episodes
+        self._envs: dict[str, tuple[Any, Any]] = {}
+        self._refs: dict[str, tuple] = {}
 
-    fixed: tuple[Any, Any] | None = None
-    """(full, state-only) envs to use for every condition instead of sampled banks."""
+    bank: Any = None
+    """A task bank to use for every condition instead of the split's sampled ones."""
 
-    def env(self, split: str, state_only: bool = False, **overrides: Any):
+    def envs(self, split: str) -> tuple[Any, Any]:
+        """(rendering, state-only) envs of a split, built once."""
         from svm_jax.env import tabletop
 
-        if self.fixed is not None:
-            return self.fixed[1] if state_only else self.fixed[0]
-        if state_only:
-            overrides["obs_mode"] = "state"
-        seed = EVAL_SEED + self.cfg.seed
-        return tabletop.make(split, cfg=self.cfg.env, seed=seed, **overrides)
+        if split not in self._envs:
+            seed = EVAL_SEED + self.cfg.seed
+            make = lambda **o: tabletop.make(split, cfg=self.cfg.env, seed=seed, **o)
+            self._envs[split] = (make(), make(obs_mode="state"))
+        return self._envs[split]
 
     def condition(self, split: str, gif: int = 0, **overrides: Any) -> dict[str, dict]:
-        """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides.
-
-        Two compiled rollouts: the policy's (rendering on) and the reference one
-        (expert and random in one program, state observations). ``gif`` > 0 keeps the
-        policy's camera frames of its first ``gif`` episodes under "frames".
-        """
+        """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides
+        (``tabletop.BANK_FIELDS`` and ``NOISE_FIELDS``). ``gif`` > 0 keeps the policy's
+        camera frames of its first ``gif`` episodes under "frames"."""
         from svm_jax import agent
         from svm_jax.data import demos
+        from svm_jax.env import tabletop
 
         b, seed = self.cfg.train.eval_batch, self.cfg.seed
-        env = self.env(split, **overrides)
+        env, plain = self.envs(split)
+        if self.bank is None:
+            bank, variant = env.condition(**overrides)
+        else:
+            bank = self.bank
+            variant = env.make_variant(bank, **{k: v for k, v in overrides.items()
+                                                if k in tabletop.NOISE_FIELDS})  # fmt: skip
         steps = _steps(env, split)
-        table = agent.instruction_table(self.text, env.bank.instructions, self.cfg.text.max_len)
+        table = agent.instruction_table(self.text, bank.instructions, self.cfg.text.max_len)
         runs = []
         for i, (g, p) in enumerate(self.policies):
             record = gif > 0 and i == 0
             res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
                                  record_obs=record, progress=False,
-                                 actor=agent.policy_actor(g, p, table))  # fmt: skip
+                                 actor=agent.policy_actor(g, p, table), variant=variant)  # fmt: skip
             if record:
                 res["frames"] = res["rgb"][:gif]
             runs.append({k: v for k, v in res.items() if k in SCALARS or k == "frames"})
         out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}}
-        plain = self.env(split, state_only=True, **overrides)
-        act, ex0, rand0 = agent.reference_actor(plain)
+        if split not in self._refs:  # one reference act function per env: one compile
+            self._refs[split] = agent.reference_actor(plain)
+        act, ex0, rand0 = self._refs[split]
         for name, c0 in (("expert", ex0), ("random", rand0)):
-            out[name] = run_actor(plain, (act, c0), self.episodes, b, seed, steps)
+            out[name] = run_actor(plain, (act, c0), self.episodes, b, seed, steps, variant)
         return out
 
 
@@ -151,15 +168,10 @@ def handwritten(ev: Evaluator, path: str) -> list[dict]:
     """Per task of a JSON-lines file (``svm_jax.env.handwritten``): success of the policy,
     the expert and random over the episodes that drew it (resets draw tasks uniformly)."""
     from svm_jax.env import handwritten as hw
-    from svm_jax.env import tabletop
 
-    bank = hw.bank_from_file(ev.cfg.env, "seen", path, seed=ev.cfg.seed)
-    full = tabletop.TabletopEnv(ev.cfg.env, "seen", bank=bank)
-    plain = tabletop.TabletopEnv(
-        dataclasses.replace(ev.cfg.env, obs_mode="state"), "seen", bank=bank
-    )
-    ev.fixed = (full, plain)
+    ev.bank = hw.bank_from_file(ev.cfg.env, "seen", path, seed=ev.cfg.seed)
     res = ev.condition("seen")
+    bank = ev.bank
     rows = []
     for i, text in enumerate(bank.instructions):
         r = {"task": i, "instruction": text}

@@ -110,7 +110,9 @@ def obs(env, world, reset_state):
     """The env's observation of the hand-laid scene (its depth carries 10 % noise)."""
     m, d = world
     on = np.array([k in LAYOUT for k in range(len(env.catalogue))])
-    ep = reset_state.info["ep"]._replace(on_table=jnp.asarray(on), key=jax.random.key(7))
+    ep = reset_state.info["ep"]._replace(
+        on_table=jnp.asarray(on), key=jax.random.key(7), noise=env.variant.noise()
+    )
     out, _ = jax.jit(env._observe)(mjx.put_data(m, d), ep)
     return jax.tree.map(np.asarray, out), on
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -123,3 +124,35 @@ def test_nan_loss_stops_naming_phase_and_step_and_keeps_the_checkpoint(tmp_path,
     assert list((run / "ckpt" / "pretrain" / "latest").iterdir()), "the checkpoint was removed"
     assert not (run / "phases" / "pretrain.json").exists()
     assert (run / "phases" / "summarizer.json").exists()  # earlier phases keep their outputs
+
+
+@pytest.mark.slow
+def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
+    tmp_path, prepared, cache
+):
+    """python -m svm_jax.evaluate end to end on a pretrained run: Tables 1, 3, 4, 5 with
+    policy / expert / random rows; the 9 env conditions run on 6 compiled rollouts
+    (policy and reference per split), not 18 (slow: 6 MJX compiles, minutes on 2 cores)."""
+    from svm_jax import evaluate
+    from svm_jax.data import demos
+
+    run = _copy(prepared, tmp_path / "ev")
+    r = _train(["--resume", str(run), *PRETRAIN], cache)
+    assert r.returncode == 0, r.stderr[-3000:]
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["env"] |= {"episode_steps": 6, "long_horizon_steps": 8}  # short episodes, same policy
+    (run / "config.json").write_text(json.dumps(cfg))
+    demos._ROLLOUTS.clear()
+    evaluate.main(["--run", str(run), "--episodes", "2"])
+    compiled = [fn._cache_size() for _, _, fn in demos._ROLLOUTS.values()]
+    assert len(compiled) == 6 and all(n == 1 for n in compiled), compiled
+    for t, conditions in (("1", 3), ("4", 4), ("5", 2)):
+        rows = list(csv.DictReader(open(run / "eval" / f"table{t}.csv")))
+        assert [x["policy"] for x in rows] == ["policy", "expert", "random"]
+        cells = [v for x in rows for k, v in x.items() if k.endswith("success %")]
+        assert len(cells) == 3 * conditions
+        assert all(re.fullmatch(r"\d+\.\d ± (\d+\.\d|nan)", c) for c in cells), cells
+    t3 = list(csv.DictReader(open(run / "eval" / "table3.csv")))
+    assert {x["decoder"].split()[0] for x in t3} == {"mamba", "transformer"}
+    assert all(float(x["ms per step"]) > 0 for x in t3)
+    assert "Table 4" in (run / "eval" / "tables.md").read_text()

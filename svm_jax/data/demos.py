@@ -82,15 +82,19 @@ def generate(
     done_chunks: list[dict[str, np.ndarray]] | None = None,
     on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
     actor: tuple[rollout.ActFn, Any] | None = None,
+    variant: tabletop.Variant | None = None,
 ) -> dict[str, np.ndarray]:
     """Roll the expert (or ``actor``) out on ``episodes`` bank draws; numpy arrays as on disk.
 
     Chunk i of ``batch`` worlds uses the key fold_in(PRNGKey(seed), i), so chunks
     are independent: ``done_chunks`` (saved by an earlier, interrupted call through
     ``on_chunk(i, arrays)``) are kept and generation goes on after them.
+    ``variant`` (``env.condition(...)``'s) draws from another bank or noise with the
+    same compiled rollout; None = the env's own.
     """
     act, carry0 = actor or expert_actor(env)
     run = _compiled(env, act, steps, record_obs)
+    variant = env.variant if variant is None else variant  # always an input: one compile
     done_chunks = list(done_chunks or [])
     chunks: dict[str, list[np.ndarray]] = defaultdict(list)
     for c in done_chunks:
@@ -100,7 +104,7 @@ def generate(
     n_chunks = -(-episodes // batch)
     for i in range(len(done_chunks), n_chunks):
         k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
-        final, traj = run(jax.random.split(k, batch), carry0)
+        final, traj = run(jax.random.split(k, batch), carry0, variant)
         n = min(batch, episodes - i * batch)
         ep = final.info["ep"]
         out = {

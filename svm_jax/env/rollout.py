@@ -26,16 +26,18 @@ class Trajectory(NamedTuple):
 
 
 def make_rollout(env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = True):
-    """A jittable ``run(keys [B], carry0) -> (final State, Trajectory)``.
+    """A jittable ``run(keys [B], carry0, variant=None) -> (final State, Trajectory)``.
 
-    ``carry0`` is the actor's initial carry for one environment (broadcast over B).
-    After an episode is done it keeps stepping, but ``valid`` is 0 and metrics
-    stop changing (success and completed subtasks never decrease).
+    ``carry0`` is the actor's initial carry for one environment (broadcast over B);
+    ``variant`` a ``tabletop.Variant`` (task bank and observation noise; None = the
+    env's own). Both are inputs: a compiled ``run`` serves any carry and variant of
+    the same shapes. After an episode is done it keeps stepping, but ``valid`` is
+    0 and metrics stop changing (success and completed subtasks never decrease).
     """
 
-    def one(key: jax.Array, carry0: Any) -> tuple[State, Trajectory]:
+    def one(key: jax.Array, carry0: Any, variant: Any) -> tuple[State, Trajectory]:
         k_reset, k_act = jax.random.split(key)
-        state = env.reset(k_reset)
+        state = env.reset_in(variant, k_reset)
 
         def body(c, k):
             state, carry, alive = c
@@ -55,7 +57,8 @@ def make_rollout(env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = Tr
         )
         return state, Trajectory(obs, action, reward, valid)
 
-    def run(keys: jax.Array, carry0: Any) -> tuple[State, Trajectory]:
-        return jax.vmap(one, in_axes=(0, None))(keys, carry0)
+    def run(keys: jax.Array, carry0: Any, variant: Any = None) -> tuple[State, Trajectory]:
+        variant = env.variant if variant is None else variant
+        return jax.vmap(one, in_axes=(0, None, None))(keys, carry0, variant)
 
     return run

@@ -51,6 +51,38 @@ class Obs(NamedTuple):
     token_mask: jax.Array  # [L]
 
 
+class Variant(NamedTuple):
+    """What may differ between calls of ONE compiled rollout of an env: the task bank's
+    arrays (``BankArrays``) and the observation noise ([] arrays). Everything else
+    of the env (its split's MuJoCo model, image size, step counts) is compiled in."""
+
+    bank: Any
+    depth_noise: jax.Array
+    box_noise: jax.Array
+    box_dropout: jax.Array
+
+    def noise(self) -> jax.Array:
+        """[3] (depth_noise, box_noise, box_dropout), as ``Episode.noise`` holds them."""
+        return jnp.stack([self.depth_noise, self.box_noise, self.box_dropout]).astype(jnp.float32)
+
+
+BANK_FIELDS = ("distractors", "paraphrase", "min_on_table", "chain_min", "chain_max")
+"""EnvConfig fields a ``Variant`` can change by sampling another bank."""
+NOISE_FIELDS = ("depth_noise", "box_noise", "box_dropout")
+"""EnvConfig fields a ``Variant`` carries as arrays."""
+
+
+def bank_arrays(bank: bank_lib.Bank) -> tuple:
+    """A bank's per-episode arrays, as ``reset`` indexes them (leading axis N)."""
+    task = tasks.TaskArrays(bank.family, bank.a, bank.b, bank.row, bank.offset, bank.row_sign,
+                            bank.n_tasks)  # fmt: skip
+    return jax.tree.map(
+        jnp.asarray,
+        (bank.on_table, bank.pos, bank.yaw, bank.rgb, task, bank.plan, bank.tokens,
+         bank.token_mask),
+    )  # fmt: skip
+
+
 class Episode(NamedTuple):
     """Per-episode state carried in ``State.info["ep"]``."""
 
@@ -67,6 +99,7 @@ class Episode(NamedTuple):
     errors: jax.Array  # [C] error at completion (nan before)
     steps: jax.Array  # [] control steps taken
     key: jax.Array
+    noise: jax.Array  # [3] depth_noise, box_noise, box_dropout of the Variant
 
 
 def _rotvec_to_mat(v: jax.Array) -> jax.Array:
@@ -108,15 +141,9 @@ class TabletopEnv(Env):
         self.mx = mjx.put_model(self.mj_model)
         self.catalogue = scene.catalogue(split)
         self.bank = bank or bank_lib.sample_bank(cfg, split, cfg.task_bank_size, seed, tokenize)
-        self._bank_arrays = jax.tree.map(
-            jnp.asarray,
-            (
-                self.bank.on_table, self.bank.pos, self.bank.yaw, self.bank.rgb,
-                tasks.TaskArrays(self.bank.family, self.bank.a, self.bank.b, self.bank.row,
-                                 self.bank.offset, self.bank.row_sign, self.bank.n_tasks),
-                self.bank.plan, self.bank.tokens, self.bank.token_mask,
-            ),
-        )  # fmt: skip
+        self.seed, self.tokenize = seed, tokenize
+        self.variant = self.make_variant(self.bank)
+        """The env's own bank and noise (``reset`` uses it; ``reset_in`` takes another)."""
         self._index_model()
         self.camera = render.make_camera(self.mj_model, "scene", cfg.image_size)
 
@@ -200,12 +227,51 @@ class TabletopEnv(Env):
     def backend(self) -> str:
         return "mjx"
 
+    # ----- variants: conditions that share one compiled program -------------------------
+    def make_variant(self, bank: bank_lib.Bank | None = None, **noise: float) -> Variant:
+        """A ``Variant`` of ``bank`` (default: the env's) with noise fields overridden."""
+        bad = sorted(set(noise) - set(NOISE_FIELDS))
+        if bad:
+            raise ValueError(f"unknown noise field(s) {bad}; known: {list(NOISE_FIELDS)}")
+        vals = {f: float(noise.get(f, getattr(self.cfg, f))) for f in NOISE_FIELDS}
+        if not 0.0 <= vals["box_dropout"] <= 1.0 or min(vals.values()) < 0.0:
+            raise ValueError(f"noise must be >= 0 (box_dropout <= 1), got {vals}")
+        arrays = bank_arrays(self.bank if bank is None else bank)
+        return Variant(arrays, *(jnp.float32(vals[f]) for f in NOISE_FIELDS))
+
+    def condition(self, **overrides: Any) -> tuple[bank_lib.Bank, Variant]:
+        """(bank, Variant) of this env's split under EnvConfig ``overrides``.
+
+        Bank fields (``BANK_FIELDS``: distractors, paraphrase, ...) sample a new bank of
+        the same size with the env's seed; noise fields (``NOISE_FIELDS``) become arrays.
+        Either way a rollout compiled for this env runs the condition without
+        recompiling. Other fields change the compiled program: build another env.
+        """
+        import dataclasses
+
+        bad = sorted(set(overrides) - set(BANK_FIELDS) - set(NOISE_FIELDS))
+        if bad:
+            raise ValueError(
+                f"{bad} cannot vary within one compiled env; "
+                f"a condition sets {list(BANK_FIELDS + NOISE_FIELDS)} (build another env)"
+            )
+        bank_over = {f: v for f, v in overrides.items() if f in BANK_FIELDS}
+        bank = self.bank
+        if any(getattr(self.cfg, f) != v for f, v in bank_over.items()):
+            cfg = dataclasses.replace(self.cfg, **bank_over)
+            bank = bank_lib.sample_bank(cfg, self.split, len(self.bank), self.seed, self.tokenize)
+        noise = {f: v for f, v in overrides.items() if f in NOISE_FIELDS}
+        return bank, self.make_variant(bank, **noise)
+
     def reset(self, rng: jax.Array) -> State:
+        return self.reset_in(self.variant, rng)
+
+    def reset_in(self, variant: Variant, rng: jax.Array) -> State:
+        """``reset`` drawing from ``variant``'s bank, observing with its noise."""
         k_idx, k_obs = jax.random.split(rng)
-        idx = jax.random.randint(k_idx, (), 0, len(self.bank))
-        on, pos, yaw, rgb, task, plan, tok, tmask = jax.tree.map(
-            lambda x: x[idx], self._bank_arrays
-        )
+        n = jax.tree.leaves(variant.bank)[0].shape[0]
+        idx = jax.random.randint(k_idx, (), 0, n)
+        on, pos, yaw, rgb, task, plan, tok, tmask = jax.tree.map(lambda x: x[idx], variant.bank)
         quat = jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
         obj_q = jnp.where(on[:, None], jnp.concatenate([pos, quat], -1), self.park)
         qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
@@ -219,7 +285,7 @@ class TabletopEnv(Env):
             target_pos=jnp.asarray(self.home_pos, jnp.float32),
             target_rot=jnp.asarray(self.home_rot, jnp.float32),
             current=jnp.zeros((), jnp.int32), errors=jnp.full(tasks.MAX_CHAIN, jnp.nan, jnp.float32),
-            steps=jnp.zeros((), jnp.int32), key=k_obs,
+            steps=jnp.zeros((), jnp.int32), key=k_obs, noise=variant.noise(),
         )  # fmt: skip
         obs, ep = self._observe(d, ep)
         zero = jnp.zeros(())
@@ -340,12 +406,13 @@ class TabletopEnv(Env):
         rgb, depth = render.rgbd(
             self.mx, d, self.camera, self.render_groups, self.geom_rgb, self.geom_slot, ep.rgb
         )
-        depth = depth * (1.0 + self.cfg.depth_noise * jax.random.normal(k_depth, depth.shape))
+        depth_noise, box_noise, box_dropout = ep.noise[0], ep.noise[1], ep.noise[2]
+        depth = depth * (1.0 + depth_noise * jax.random.normal(k_depth, depth.shape))
         rot = d.xmat[self.obj_body]
         corners = pos[:, None, :] + jnp.einsum("kij,kcj->kci", rot, self.corners)
         box, mask = render.boxes(self.camera, corners, ep.on_table)
-        box = box + self.cfg.box_noise * jax.random.normal(k_box, box.shape) * mask[:, None]
-        keep = jax.random.uniform(k_drop, mask.shape) >= self.cfg.box_dropout
+        box = box + box_noise * jax.random.normal(k_box, box.shape) * mask[:, None]
+        keep = jax.random.uniform(k_drop, mask.shape) >= box_dropout
         mask = mask * keep
         box = jnp.clip(box, 0.0, 1.0) * mask[:, None]
         yaw = _yaw_of(d.xquat[self.obj_body])
