@@ -172,6 +172,10 @@ class ModelConfig:
     fusion_mlp_ratio: int = 4
     alpha_geo_init: float = 2.0
     """Initial weighting factor of spatial tokens in the step pooling (learned, > 0)."""
+    prev_action: bool = False
+    """Feed the previous action into the step input. Off by default: with teacher forcing
+    the tiny policy learned to copy it (MSE 0.031 against 0.033 for copying, 0.16 with
+    it zeroed; BUILD_NOTES), the copycat failure of behaviour cloning."""
     # --- Mamba (S6)
     d_state: int = 16
     """N: SSM state size per channel."""

@@ -58,12 +58,16 @@ def _other(obs, seed):
     return random_obs(seed, CFG, (B,))
 
 
-def test_encode_shape_and_prev_action_matters(inputs):
+def test_encode_shape_and_prev_action_is_off_unless_asked(inputs):
     x = _encode(inputs, Gates.make())
     assert x.shape == (B, CFG.model.d_model) and np.all(np.isfinite(x))
     obs, tokens, mask, prev = inputs
     x2 = _encode_fn()(_split("mamba")[1], obs, tokens, mask, Gates.make(), prev + 1.0)
-    assert not np.allclose(x, x2)
+    np.testing.assert_array_equal(x, x2)  # default: the previous action is not an input
+    cfg = replace(CFG, model=replace(CFG.model, prev_action=True))
+    g, state = nnx.split(build(cfg, fast_rngs(0)))
+    enc = jax.jit(lambda s, p: nnx.merge(g, s).encode(obs, tokens, mask, Gates.make(), p))
+    assert not np.allclose(enc(state, prev), enc(state, prev + 1.0))
 
 
 def test_depth_gate_removes_depth(inputs):

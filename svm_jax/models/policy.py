@@ -112,6 +112,7 @@ class Policy(nnx.Module):
     def __init__(self, cfg: Config, *, rngs: nnx.Rngs):
         m = cfg.model
         self.action_dim = m.action_dim
+        self.use_prev_action = m.prev_action
         self.grid = cfg.env.image_size // m.vit_patch
         self.vit = ViT(
             cfg.env.image_size,
@@ -174,7 +175,7 @@ class Policy(nnx.Module):
         Returns x_t: [B, d].
         """
         h, mask, spatial, text = self.fused_tokens(obs, text_tokens, text_mask, gates)
-        if prev_action is None:
+        if prev_action is None or not self.use_prev_action:  # off: the layer sees zeros
             prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
         return self.fusion.step_input(
             h, mask, spatial, text, text_mask > 0.5, obs.proprio, prev_action
