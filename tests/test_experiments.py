@@ -1,0 +1,84 @@
+"""The experiment scripts: efficiency.py writes Table 3 and its plots; robustness.py's errors."""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+EXPERIMENTS = Path(__file__).parents[1] / "experiments"
+
+
+def _script(name: str):
+    """Import ``experiments/<name>.py`` (its folder on sys.path, as when run as a script)."""
+    if str(EXPERIMENTS) not in sys.path:
+        sys.path.insert(0, str(EXPERIMENTS))
+    return importlib.import_module(name)
+
+
+def test_efficiency_writes_table3_csv_and_plots(tmp_path):
+    eff = _script("efficiency")
+    argv = ["--horizons", "2,4", "--batch", "1", "--reps", "1", "--warmup", "0"]
+    paths = eff.main([*argv, "--out", str(tmp_path)])
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "efficiency_tiny.csv", "efficiency_tiny.md",
+        "efficiency_tiny_memory.png", "efficiency_tiny_runtime.png"]  # fmt: skip
+    rows = list(csv.DictReader(paths["csv"].open()))
+    got = sorted((r["decoder"], r["mode"], int(r["horizon"])) for r in rows)
+    want = sorted((d, m, h) for d in ("mamba", "transformer") for m in ("step", "sequence")
+                  for h in (2, 4))  # fmt: skip
+    assert got == want
+    for r in rows:
+        ms = r["ms_per_step"] if r["mode"] == "step" else r["ms_per_sequence"]
+        assert float(ms) > 0 and int(r["compiled_peak_bytes"]) > 0
+    md = paths["md"].read_text()
+    for needle in ("- command: `python experiments/efficiency.py --horizons 2,4", "- commit: ",
+                   "- preset: tiny", "- device: ", "| h = 2 | h = 4 |", "Mamba recurrent step",
+                   "Transformer KV-cache step", "Mamba parallel scan",
+                   "Transformer full attention"):  # fmt: skip
+        assert needle in md
+    for kind in ("runtime", "memory"):
+        assert paths[kind].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the KV cache grows with the horizon, the Mamba state does not
+    mem = {(r["decoder"], r["mode"], int(r["horizon"])): int(r["argument_size_in_bytes"])
+           for r in rows}  # fmt: skip
+    assert mem[("transformer", "step", 4)] > mem[("transformer", "step", 2)]
+    assert mem[("mamba", "step", 4)] == mem[("mamba", "step", 2)]
+
+
+def test_efficiency_rejects_bad_horizons(capsys):
+    eff = _script("efficiency")
+    with pytest.raises(SystemExit):
+        eff.main(["--horizons", "10,x"])
+    assert "expected comma-separated integers" in capsys.readouterr().err
+
+
+def _robustness_error(argv: list[str]) -> str:
+    rob = _script("robustness")
+    with pytest.raises(SystemExit) as e:
+        rob.main(argv)
+    return str(e.value)
+
+
+def test_robustness_missing_run_dir_is_a_clear_error(tmp_path):
+    msg = _robustness_error(["--run", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert msg == f"robustness: --run {tmp_path / 'nope'}: no such run directory"
+    msg = _robustness_error(["--run", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert "config.json does not exist (not a run directory)" in msg
+    assert not (tmp_path / "o").exists()  # nothing written on errors
+
+
+def test_robustness_untrained_run_names_the_missing_phase(tmp_path):
+    from svm_jax import config as config_lib
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = config_lib.get_preset("tiny")
+    (run / "config.json").write_text(json.dumps(config_lib.to_dict(cfg)))
+    msg = _robustness_error(["--run", str(run), "--out", str(tmp_path / "o")])
+    assert msg.startswith("robustness: ") and "run the text phase first" in msg
+    assert sorted(p.name for p in run.iterdir()) == ["config.json"]
