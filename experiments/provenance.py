@@ -29,8 +29,10 @@ def commit() -> str:
 
 
 def machine() -> str:
-    """Host, CPU and core count, e.g. ``vm, x86_64, 2 CPU cores``."""
-    return f"{platform.node()}, {platform.machine()}, {os.cpu_count()} CPU cores"
+    """Host, CPU, core count and 1-minute load, e.g. ``vm, x86_64, 2 CPU cores, load 1.9``
+    (timings on a shared machine are only comparable at similar load)."""
+    load = f", load {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+    return f"{platform.node()}, {platform.machine()}, {os.cpu_count()} CPU cores{load}"
 
 
 def device() -> str:
