@@ -22,6 +22,7 @@ import argparse
 import csv
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -131,18 +132,15 @@ def main(argv: list[str] | None = None) -> None:
     out, name = Path(args.out), run.resolve().name
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    tmp = out / f".robustness_{name}"  # write_table writes .md/.csv per table; keep them aside
     md = [provenance.header(f"Robustness of {name} (Tables 4 and 5)", cfg.name,
                             ["experiments/robustness.py", *(argv or sys.argv[1:])]),  # fmt: skip
           f"{ev.episodes} episodes per condition, {len(policies)} run(s); "
           "cells are mean ± 95 % interval over episodes.\n"]  # fmt: skip
-    md.append(evaluate.write_table(tmp / "table4", "Table 4: robustness (success %)",
-                                   evaluate.table4(ev)))  # fmt: skip
-    md.append(evaluate.write_table(tmp / "table5", "Table 5: canonical vs paraphrased "
-                                   "(held-out templates)", evaluate.table5(ev)))  # fmt: skip
-    for f in sorted(tmp.iterdir()):
-        f.unlink()
-    tmp.rmdir()
+    with tempfile.TemporaryDirectory() as tmp:  # write_table also writes per-table files
+        md.append(evaluate.write_table(Path(tmp) / "table4", "Table 4: robustness (success %)",
+                                       evaluate.table4(ev)))  # fmt: skip
+        md.append(evaluate.write_table(Path(tmp) / "table5", "Table 5: canonical vs "
+                                       "paraphrased (held-out templates)", evaluate.table5(ev)))  # fmt: skip
     rows = numeric_rows(ev.raw)
     stem = out / f"robustness_{name}"
     md.append(f"![success per condition]({stem.name}.png)\n")

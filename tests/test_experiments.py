@@ -82,3 +82,41 @@ def test_robustness_untrained_run_names_the_missing_phase(tmp_path):
     msg = _robustness_error(["--run", str(run), "--out", str(tmp_path / "o")])
     assert msg.startswith("robustness: ") and "run the text phase first" in msg
     assert sorted(p.name for p in run.iterdir()) == ["config.json"]
+
+
+def test_robustness_writes_tables_csv_and_plot_under_out(tmp_path, monkeypatch):
+    """The report path on recorded conditions (rollouts faked: no MJX compile)."""
+    import numpy as np
+
+    from svm_jax import config as config_lib
+    from svm_jax import evaluate
+
+    rob = _script("robustness")
+    run = tmp_path / "myrun"
+    run.mkdir()
+    cfg = config_lib.get_preset("tiny")
+    monkeypatch.setattr(rob, "load", lambda run, runs, which: (cfg, None, [None]))
+
+    def fake_condition(self, split, gif=0, **overrides):
+        rate = {"policy": 0.25, "expert": 0.75, "random": 0.0}
+        n = self.episodes
+        return {p: {"success": (np.arange(n) < r * n).astype(np.float32),
+                    "spatial_error_cm": np.full(n, 10.0 * (1 - r))} for p, r in rate.items()}  # fmt: skip
+
+    monkeypatch.setattr(evaluate.Evaluator, "condition", fake_condition)
+    out = tmp_path / "out"
+    rob.main(["--run", str(run), "--episodes", "4", "--out", str(out)])
+    assert sorted(p.name for p in out.iterdir()) == [
+        "robustness_myrun.csv", "robustness_myrun.md", "robustness_myrun.png"]  # fmt: skip
+    assert sorted(p.name for p in run.iterdir()) == []  # nothing written into the run
+    md = (out / "robustness_myrun.md").read_text()
+    for needle in ("### Table 4: robustness", "### Table 5: canonical vs paraphrased",
+                   "| expert | 75.0 ± ", "- command: `python experiments/robustness.py --run"):  # fmt: skip
+        assert needle in md
+    rows = list(csv.DictReader((out / "robustness_myrun.csv").open()))
+    conds = sorted({r["condition"] for r in rows})
+    assert conds == sorted(["distractors=medium", "distractors=high", "depth_noise=0.1",
+                            "depth_noise=0.2", "paraphrase=canonical", "paraphrase=heldout"])  # fmt: skip
+    assert len(rows) == 18 and {r["table"] for r in rows} == {"4", "5"}
+    pol = [r for r in rows if r["policy"] == "policy"]
+    assert all(float(r["success_pct"]) == 25.0 and r["episodes"] == "4" for r in pol)
