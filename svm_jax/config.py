@@ -6,7 +6,8 @@ live in NamedTuples next to the code that uses them.
 
 Each section is owned by one package: ``EnvConfig`` by ``svm_jax.env``,
 ``TextConfig`` by ``svm_jax.text``, ``ModelConfig`` by ``svm_jax.models``,
-``CotrlConfig`` by ``svm_jax.cotrl``, ``TrainConfig`` by ``svm_jax.train``.
+``CotrlConfig`` by ``svm_jax.cotrl``, ``TrainConfig`` by ``svm_jax.train``,
+``MeshConfig`` by ``svm_jax.sharding``.
 
 ``apply_overrides(cfg, ["model.decoder=transformer", ...])`` is the command
 line's way in: each value is parsed to the field's type, and a bad path or
@@ -302,6 +303,31 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """Devices and hosts (owned by ``svm_jax.sharding``); placement only, never results.
+
+    The mesh has axes ("data", "fsdp") of sizes data x fsdp, which must equal the
+    number of devices over all processes (the 1 x 1 default uses the first device).
+    Batches (``cotrl.num_envs`` worlds, ``train.bc_batch`` windows) are split along
+    "data"; parameters and optimizer state are replicated, or sharded along "fsdp".
+    Several hosts: set ``coordinator`` / ``num_processes`` / ``process_id`` (or the
+    env vars SVM_JAX_COORDINATOR, SVM_JAX_NUM_PROCESSES, SVM_JAX_PROCESS_ID; or
+    ``num_processes`` 0 to let jax detect SLURM / Open MPI / TPU / Kubernetes).
+    """
+
+    data: int = 1
+    """Devices the batch is split over (must divide cotrl.num_envs and train.bc_batch)."""
+    fsdp: int = 1
+    """Devices each parameter is sharded over (its largest axis divisible by fsdp; else replicated)."""
+    coordinator: str = ""
+    """host:port of process 0 for jax.distributed.initialize; empty = $SVM_JAX_COORDINATOR."""
+    num_processes: int = 1
+    """Processes (hosts) in the run; 1 = single process; 0 = detect from the cluster."""
+    process_id: int = -1
+    """This process's index; -1 = $SVM_JAX_PROCESS_ID or detect from the cluster."""
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     name: str = "tiny"
     seed: int = 0
@@ -310,6 +336,7 @@ class Config:
     model: ModelConfig = ModelConfig()
     cotrl: CotrlConfig = CotrlConfig()
     train: TrainConfig = TrainConfig()
+    mesh: MeshConfig = MeshConfig()
 
 
 PRESETS: dict[str, Config] = {
@@ -491,6 +518,14 @@ def check(cfg: Config) -> None:
         raise ConfigError(
             f"cotrl.beam_samples: {cfg.cotrl.beam_samples} < cotrl.beam_width {cfg.cotrl.beam_width}"
         )
+    for name in ("data", "fsdp"):
+        if getattr(cfg.mesh, name) <= 0:
+            raise ConfigError(f"mesh.{name}: must be positive, got {getattr(cfg.mesh, name)}")
+    for path in ("cotrl.num_envs", "train.bc_batch"):
+        section, name = path.split(".")
+        n = getattr(getattr(cfg, section), name)
+        if n % cfg.mesh.data:
+            raise ConfigError(f"mesh.data: {cfg.mesh.data} does not divide {path} {n}")
     if not 0.0 <= cfg.env.depth_noise <= 1.0:
         raise ConfigError(f"env.depth_noise: {cfg.env.depth_noise} is not in [0, 1]")
 
