@@ -23,7 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
+from jax.sharding import Mesh
 
+from svm_jax import sharding
 from svm_jax.config import Config
 from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
 from svm_jax.models.fusion import Gates
@@ -90,15 +92,26 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     )
 
 
-def make_bc_step(cfg: Config, graphdef: nnx.GraphDef, tx: optax.GradientTransformation):
-    """jit(step(params, opt_state, batch) -> (params, opt_state, metrics)); donates the state."""
+def make_bc_step(
+    cfg: Config, graphdef: nnx.GraphDef, tx: optax.GradientTransformation, mesh: Mesh | None = None
+):
+    """jit(step(params, opt_state, batch) -> (params, opt_state, metrics)); donates the state.
+
+    With a ``mesh`` (``svm_jax.sharding.make_mesh``) the batch is split along "data"
+    and the state laid out by ``param_shardings``; place the inputs that way
+    (``place_params``, ``global_batch``) so every call hits the one executable.
+    """
     gates = Gates.make()
     w = cfg.train.bc_nll_weight
 
     def step(params: nnx.State, opt_state: Any, batch: BCBatch):
+        batch = sharding.constrain_batch(batch, mesh)
         grads, m = jax.grad(lambda p: bc_loss(graphdef, p, batch, gates, w), has_aux=True)(params)
         updates, opt_state = tx.update(grads, opt_state, params)
         m = m | {"grad_norm": optax.global_norm(grads)}
-        return optax.apply_updates(params, updates), opt_state, m
+        params, opt_state = sharding.constrain_params(
+            (optax.apply_updates(params, updates), opt_state), mesh
+        )
+        return params, opt_state, m
 
     return jax.jit(step, donate_argnums=(0, 1))

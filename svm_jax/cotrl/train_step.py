@@ -28,7 +28,9 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import nnx
+from jax.sharding import Mesh
 
+from svm_jax import sharding
 from svm_jax.config import Config
 from svm_jax.cotrl import beam, ppo, refine, reward
 from svm_jax.models.fusion import Gates
@@ -84,8 +86,16 @@ def make_steps(
     sum_graphdef: nnx.GraphDef,
     phi_graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
+    mesh: Mesh | None = None,
 ):
     """(jit(train_step), jit(score_step)).
+
+    With a ``mesh`` (``svm_jax.sharding.make_mesh``) the B worlds, their rollouts
+    and candidates are split along "data" (B keys are split globally, then sharded,
+    so each device / host resets and simulates only its slice of the same worlds
+    one device would), the state is laid out by ``param_shardings`` and XLA reduces
+    the gradients. Place ``ts`` with ``place_params`` and ``frozen`` / ``key`` with
+    ``place_replicated``, so every call hits the one executable.
 
     ``train_step(ts, frozen, key) -> (ts, metrics)``: the whole CoT-RL update.
     ``score_step(params, frozen, key) -> metrics``: its rollout, beam search and
@@ -152,11 +162,13 @@ def make_steps(
     def candidates(params, frozen: Frozen, key: jax.Array):
         """Reset B worlds, run the prefix, propose K candidates each and score them."""
         k_reset, k_beam = jax.random.split(key)
-        states = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+        keys = sharding.constrain_batch(jax.random.split(k_reset, b), mesh)
+        states = sharding.constrain_batch(jax.vmap(env.reset)(keys), mesh)
         idx = states.info["ep"].index
         tt, tm, goal = frozen.text_tokens[idx], frozen.text_mask[idx], frozen.goal_emb[idx]
         states, carry, prev = prefix(params, states, tt, tm)
         out = jax.lax.stop_gradient(propose(params, k_beam, states, tt, tm, carry, prev))
+        out = sharding.constrain_batch(out, mesh)
         r, r_metrics = score(frozen, out, goal)
         return out, r, r_metrics, (tt, tm, carry, prev)
 
@@ -178,6 +190,7 @@ def make_steps(
             return (optax.apply_updates(params, updates), opt_state), m
 
         (params, opt_state), m = jax.lax.scan(epoch, (ts.params, ts.opt_state), None, c.ppo_epochs)
+        params, opt_state = sharding.constrain_params((params, opt_state), mesh)
         metrics = jax.tree.map(lambda v: v[-1], m) | {
             name: jnp.mean(v) for name, v in r_metrics.items()
         }
