@@ -5,6 +5,12 @@ CheckpointManager layouts, one step kept each). Every checkpoint carries the
 pytree (parameters, optimizer state, step, key) and a JSON dict (metrics, the
 phase's host-side counters). Saves are synchronous and atomic (orbax writes a
 temporary directory and renames it), so a killed run keeps its last checkpoint.
+
+Sharded state: jax arrays are saved as they lie (each process writes the shards
+it holds; every process must call ``save``), and ``restore`` lays each array out
+as its target does, so a state saved on N devices restores onto a mesh of any
+size (``svm_jax.sharding.place_params`` builds such a target). Multi-host runs
+need the run directory on a filesystem all hosts share.
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -47,7 +54,8 @@ class PhaseCheckpoints:
         ``tree``: a dict of pytrees (e.g. params, opt); each is its own orbax item, so
         a reader may restore some of them (the policy's params without its optimizer).
         """
-        tree = jax.device_get(tree)
+        # jax arrays stay sharded (orbax writes each process's shards); the rest is host data
+        tree = jax.tree.map(lambda x: x if isinstance(x, jax.Array) else np.asarray(x), tree)
         args = lambda m: ocp.args.Composite(
             meta=ocp.args.JsonSave(m), **{k: ocp.args.StandardSave(v) for k, v in tree.items()}
         )
@@ -63,7 +71,11 @@ class PhaseCheckpoints:
 
     def restore(self, target: dict[str, Any], which: str = "latest") -> tuple[dict, dict]:
         """The saved items named by ``target``'s keys (each shaped like its value) and the
-        JSON dict. Items saved but not asked for are not read."""
+        JSON dict. Items saved but not asked for are not read.
+
+        A jax-array leaf of ``target`` (or a ``jax.ShapeDtypeStruct`` with a sharding)
+        gives its layout to the restored array, whatever mesh the checkpoint was saved on.
+        """
         mgr = {"latest": self.latest, "best": self.best}[which]
         step = mgr.latest_step()
         if step is None:
