@@ -3,6 +3,16 @@
     python -m svm_jax.train                          # the tiny preset, a new run directory
     python -m svm_jax.train --preset paper --model.decoder transformer
     python -m svm_jax.train --resume runs/tiny-20261214-2100
+    python -m svm_jax.train --mesh.data 4 --cotrl.num_envs 8   # 4 GPUs of one host
+
+Scale-out (``svm_jax.sharding``): ``--mesh.data N`` splits the pretraining and
+CoT-RL batches over N devices, ``--mesh.fsdp M`` shards parameters and optimizer
+state; several hosts start the same command with ``--mesh.coordinator``,
+``--mesh.num_processes``, ``--mesh.process_id`` (or SVM_JAX_* env vars). Only
+process 0 writes the run directory's logs, config and summaries; the host-side
+phases (demos, text, summarizer, eval) run on process 0 while the others wait;
+pretraining and CoT-RL run on all. ``--resume`` accepts ``--mesh.*`` overrides:
+a checkpoint restores onto any mesh.
 
 Every config field is a flag (``--section.field VALUE``; ``--help`` lists them
 with their documentation). Phases run in order and each is skipped when its
@@ -46,10 +56,13 @@ import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
+from svm_jax import sharding  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.runs import TrainingError, load_policy, load_summarizer, load_text  # noqa: E402
 
 PHASES = ("demos", "text", "summarizer", "pretrain", "cotrl", "eval")
+HOST_PHASES = ("demos", "text", "summarizer", "eval")
+"""Phases that run on process 0 only (the others wait); pretrain and cotrl run on all."""
 
 
 # --------------------------------------------------------------------------- command line
@@ -122,9 +135,12 @@ def resolve(args: argparse.Namespace) -> tuple[Config, Path]:
         if not f.exists():
             raise TrainingError(f"--resume {root}: {f} does not exist (not a run directory)")
         cfg = config_lib.from_dict(json.loads(f.read_text()))
-        if overrides or args.seed is not None:
-            raise config_lib.ConfigError("--resume takes the run's config; drop the overrides")
-        return cfg, root
+        placement = [o for o in overrides if o.startswith("mesh.")]  # never changes results
+        if len(placement) < len(overrides) or args.seed is not None:
+            raise config_lib.ConfigError(
+                "--resume takes the run's config; drop the overrides (only --mesh.* may change)"
+            )
+        return config_lib.apply_overrides(cfg, placement), root
     cfg = config_lib.get_preset(args.preset)
     if args.seed is not None:
         cfg = dataclasses.replace(cfg, seed=args.seed)
@@ -137,16 +153,30 @@ def resolve(args: argparse.Namespace) -> tuple[Config, Path]:
 
 
 class Run:
-    """Files of a run directory; metrics go to metrics.jsonl and TensorBoard."""
+    """Files of a run directory; metrics go to metrics.jsonl and TensorBoard.
+
+    Only process 0 (``sharding.is_main_process``) writes; on the others ``log``,
+    ``finish`` and ``truncate`` do nothing, so a multi-host run has one writer.
+    """
 
     def __init__(self, root: Path, cfg: Config):
         self.root, self.cfg = root, cfg
-        root.mkdir(parents=True, exist_ok=True)
-        (root / "phases").mkdir(exist_ok=True)
-        f = root / "config.json"
-        if not f.exists():
-            f.write_text(json.dumps(config_lib.to_dict(cfg), indent=1))
+        self.main = sharding.is_main_process()
+        self._mesh = None
+        if self.main:
+            root.mkdir(parents=True, exist_ok=True)
+            (root / "phases").mkdir(exist_ok=True)
+            f = root / "config.json"
+            if not f.exists():
+                f.write_text(json.dumps(config_lib.to_dict(cfg), indent=1))
         self._tb = None
+
+    @property
+    def mesh(self):
+        """The ("data", "fsdp") device mesh of ``cfg.mesh`` (built on first use)."""
+        if self._mesh is None:
+            self._mesh = sharding.make_mesh(self.cfg.mesh)
+        return self._mesh
 
     @property
     def tb(self):
@@ -160,6 +190,8 @@ class Run:
         return (self.root / "phases" / f"{phase}.json").exists()
 
     def finish(self, phase: str, summary: dict) -> None:
+        if not self.main:
+            return
         f = self.root / "phases" / f"{phase}.json"
         f.write_text(json.dumps(summary))
         print(f"[{phase}] done: " + json.dumps(summary), flush=True)
@@ -167,13 +199,15 @@ class Run:
     def truncate(self, phase: str, after: int) -> None:
         """Drop metric rows of ``phase`` past step ``after`` (they are redone on resume)."""
         f = self.root / "metrics.jsonl"
-        if not f.exists():
+        if not self.main or not f.exists():
             return
         rows = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
         keep = [r for r in rows if not (r["phase"] == phase and r["step"] > after)]
         f.write_text("".join(json.dumps(r) + "\n" for r in keep))
 
     def log(self, phase: str, step: int, metrics: dict[str, float]) -> None:
+        if not self.main:
+            return
         row = {"phase": phase, "step": step, **{k: float(v) for k, v in metrics.items()}}
         with open(self.root / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row) + "\n")
@@ -352,20 +386,21 @@ def _loop(run: Run, phase: str, total: int, state: Any, step_fn, meta_fn=None) -
     t = run.cfg.train
     ck = PhaseCheckpoints(run.root / "ckpt" / phase)
     start = 0
+    # commit every leaf to the mesh (``param_shardings``): a mix of committed (restored)
+    # and uncommitted (fresh) leaves compiles the step a second time on its second call;
+    # a restore takes the layout of this target, whatever mesh the checkpoint came from
+    state = sharding.place_params(state, run.mesh)
     if ck.latest_step() is not None:
         state, saved = ck.restore(state)
         start = int(saved["step"])
         print(f"[{phase}] resumed at step {start}", flush=True)
     run.truncate(phase, start)
-    # commit every leaf to the device: a mix of committed (restored) and uncommitted
-    # (freshly initialised) leaves compiles the step a second time on its second call
-    state = jax.device_put(state, jax.devices()[0])
     bar = _progress(total, phase, initial=start)
     window: list[dict] = []
     last_ck = start or None
     for i in range(start, total):
         state, m = step_fn(state, i)
-        m = {k: float(v) for k, v in jax.device_get(m).items()}
+        m = {k: float(v) for k, v in sharding.to_host(m).items()}
         _check_finite(phase, i + 1, m, last_ck)
         window.append(m)
         bar.update(1)
@@ -393,13 +428,12 @@ def phase_pretrain(run: Run, text) -> dict:
     data, table = _demo_tables(run, text)
     g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
     tx = pretrain.make_optimizer(cfg)
-    step = pretrain.make_bc_step(cfg, g, tx)
+    step = pretrain.make_bc_step(cfg, g, tx, run.mesh)
 
     def step_fn(state, i):
         host = demos.batch_at(data, i, t.bc_batch, t.bc_window, cfg.seed)
-        p, o, m = step(
-            state["params"], state["opt"], pretrain.to_batch(host, table.tokens, table.mask)
-        )
+        batch = pretrain.to_batch(host, table.tokens, table.mask)
+        p, o, m = step(state["params"], state["opt"], sharding.global_batch(batch, run.mesh))
         return {"params": p, "opt": o}, m
 
     state, last = _loop(run, "pretrain", t.bc_steps, {"params": params, "opt": tx.init(params)},
@@ -418,13 +452,15 @@ def phase_cotrl(run: Run, text) -> dict:
     sg, sp = load_summarizer(run.root, cfg)
     table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
     frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
+    frozen = sharding.place_replicated(frozen, run.mesh)
     tx = ppo.make_optimizer(cfg.cotrl)
-    step = train_step.make_train_step(cfg, env, g, sg, text.phi_graphdef, tx)
+    step = train_step.make_train_step(cfg, env, g, sg, text.phi_graphdef, tx, mesh=run.mesh)
     ts0 = train_step.init_train_state(params, tx)._asdict()
     base = jax.random.key(cfg.seed + 31)
 
     def step_fn(state, i):
-        ts, m = step(train_step.TrainState(**state), frozen, jax.random.fold_in(base, i))
+        key = sharding.place_replicated(jax.random.fold_in(base, i), run.mesh)
+        ts, m = step(train_step.TrainState(**state), frozen, key)
         m = dict(m)
         m["score"] = -m["clip_score"]
         return ts._asdict(), m
@@ -451,6 +487,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser().parse_args(argv)
     try:
         cfg, root = resolve(args)
+        sharding.initialize_distributed(cfg.mesh)  # before anything touches a device
     except config_lib.ConfigError as e:
         raise SystemExit(f"config error: {e}") from None
     phases = [p.strip() for p in args.phases.split(",") if p.strip()]
@@ -459,7 +496,8 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"unknown phase(s) {unknown}; known: {list(PHASES)}")
     run = Run(root, cfg)
     print(f"run {root} (preset {cfg.name}, decoder {cfg.model.decoder}, backend "
-          f"{jax.default_backend()})", flush=True)  # fmt: skip
+          f"{jax.default_backend()}, process {jax.process_index()}/{jax.process_count()}, "
+          f"mesh {cfg.mesh.data}x{cfg.mesh.fsdp})", flush=True)  # fmt: skip
     text = None
     t0 = time.time()
     try:
@@ -476,6 +514,9 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 continue
             p0 = time.time()
+            if phase in HOST_PHASES and not run.main:
+                sharding.barrier(f"phase {phase}")  # process 0 writes its outputs
+                continue
             if phase == "demos":
                 summary = phase_demos(run, args.demos)
             elif phase == "text":
@@ -483,6 +524,8 @@ def main(argv: list[str] | None = None) -> None:
             else:
                 summary = globals()[f"phase_{phase}"](run, text)
             run.finish(phase, summary | {"seconds": round(time.time() - p0, 1)})
+            if phase in HOST_PHASES:
+                sharding.barrier(f"phase {phase}")
     except TrainingError as e:
         run.close()
         raise SystemExit(f"training stopped: {e}") from None
