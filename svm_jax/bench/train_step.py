@@ -1,6 +1,7 @@
 """python -m svm_jax.bench train_step: the one compiled CoT-RL step, timed.
 
     python -m svm_jax.bench train_step [--preset tiny] [--reps 3] [--set section.field=V ...]
+        [--mesh.data N] [--mesh.fsdp M]
 
 Builds the policy, summarizer and phi at the preset's sizes (random init: the
 step's cost does not depend on the weights), trains the BPE tokenizer, encodes
@@ -11,7 +12,14 @@ it ``--reps`` times after one warm-up call. Prints one JSON line:
 * ``step_s``: median wall time of one step (rollout -> beam search in K MJX
   worlds -> quantize -> summarize -> CLIPScore -> PPO epochs);
 * ``env_steps_per_step`` = B * (rollout_steps + K * T) control steps, and
-  ``env_steps_per_s`` = that / step_s.
+  ``env_steps_per_s`` = that / step_s, and ``env_steps_per_s_per_device`` = that
+  / (mesh.data * mesh.fsdp).
+
+``--mesh.data N`` splits the ``cotrl.num_envs`` worlds over N devices (N must
+divide it; ``svm_jax.sharding``). On a CPU,
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` makes N host devices; they
+share the machine's cores, so such a figure measures the sharded program's
+overhead, not a speed-up.
 
 A second line (``what=best_of_k``) times inference-time refinement for one
 world: ``policy_step_ms`` (one recurrent policy step, the plain controller) and
@@ -32,6 +40,7 @@ import jax
 from flax import nnx
 
 from svm_jax import config as config_lib
+from svm_jax import sharding
 from svm_jax.agent import TextStack, instruction_table, policy_actor
 from svm_jax.cotrl import ppo, refine, reward, summarizer, train_step
 from svm_jax.env import language, tabletop
@@ -71,8 +80,12 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--set", nargs="*", default=[], metavar="section.field=V")
     ap.add_argument("--no-best-of-k", action="store_true", help="skip the refinement latency")
+    ap.add_argument("--mesh.data", dest="data", type=int, default=1, help="devices for the batch")
+    ap.add_argument("--mesh.fsdp", dest="fsdp", type=int, default=1, help="devices per parameter")
     args = ap.parse_args(argv)
-    cfg = config_lib.apply_overrides(config_lib.get_preset(args.preset), args.set)
+    mesh_set = [f"mesh.data={args.data}", f"mesh.fsdp={args.fsdp}"]
+    cfg = config_lib.apply_overrides(config_lib.get_preset(args.preset), args.set + mesh_set)
+    mesh = sharding.make_mesh(cfg.mesh)
     c = cfg.cotrl
     env = tabletop.make("seen", cfg=cfg.env)
     with tempfile.TemporaryDirectory() as d:
@@ -86,17 +99,19 @@ def main(argv: list[str]) -> None:
     )
     frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, fp)
     tx = ppo.make_optimizer(c)
-    step = train_step.make_train_step(cfg, env, pg, sg, fg, tx)
-    ts = train_step.init_train_state(pp, tx)
+    step = train_step.make_train_step(cfg, env, pg, sg, fg, tx, mesh=mesh)
+    ts = sharding.place_params(train_step.init_train_state(pp, tx), mesh)
+    frozen = sharding.place_replicated(frozen, mesh)
+    key = lambda i: sharding.place_replicated(jax.random.key(i), mesh)
     t0 = time.perf_counter()
-    compiled = step.lower(ts, frozen, jax.random.key(0)).compile()
+    compiled = step.lower(ts, frozen, key(0)).compile()
     compile_s = time.perf_counter() - t0
-    ts, m = compiled(ts, frozen, jax.random.key(0))
+    ts, m = compiled(ts, frozen, key(0))
     jax.block_until_ready(m)
     times = []
     for i in range(args.reps):
         t0 = time.perf_counter()
-        ts, m = compiled(ts, frozen, jax.random.key(i + 1))
+        ts, m = compiled(ts, frozen, key(i + 1))
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     step_s = statistics.median(times)
@@ -108,8 +123,12 @@ def main(argv: list[str]) -> None:
         "rollout_steps": c.rollout_steps, "ppo_epochs": c.ppo_epochs, "image_size": cfg.env.image_size,
         "compile_s": round(compile_s, 2), "step_s": round(step_s, 4), "reps": args.reps,
         "env_steps_per_step": n_env, "env_steps_per_s": round(n_env / step_s, 2),
+        "mesh_data": args.data, "mesh_fsdp": args.fsdp, "devices": args.data * args.fsdp,
+        "env_steps_per_s_per_device": round(sharding.per_device(n_env / step_s, mesh), 2),
         "clip_score": float(m["clip_score"]), "device": dev.device_kind, "platform": dev.platform,
     }), flush=True)  # fmt: skip
     if not args.no_best_of_k:
-        row = best_of_k_row(cfg, env, pg, ts.params, sg, fg, frozen, table, args.reps)
+        params = jax.device_put(ts.params, jax.devices()[0])  # one world: one device
+        frozen = jax.device_put(frozen, jax.devices()[0])
+        row = best_of_k_row(cfg, env, pg, params, sg, fg, frozen, table, args.reps)
         print(json.dumps(row | {"device": dev.device_kind, "platform": dev.platform}), flush=True)
