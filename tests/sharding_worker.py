@@ -71,7 +71,8 @@ def run_steps(cfg, g, params, tx, devices, n_steps, every=None):
     seen = {}
     for i in range(n_steps):
         t0 = time.time()
-        p, o, _ = step(p, o, sharding.global_batch(batch(cfg, i), mesh))
+        p, o, m = step(p, o, sharding.global_batch(batch(cfg, i), mesh))
+        seen[f"metrics{i}"] = sharding.to_host(m)
         jax.block_until_ready(p)
         print(f"{cfg.mesh.data}x{cfg.mesh.fsdp} step {i}: {time.time() - t0:.1f}s", file=sys.stderr)
         if every and i + 1 in every:
@@ -91,7 +92,7 @@ def equiv(out: Path, fsdp_step: bool = False) -> None:
     g, params = nnx.split(build(cfg1, fast_rngs(0)))
     params = jax.device_get(params)
     tx = pretrain.make_optimizer(cfg1)
-    p1, o1, _, _ = run_steps(cfg1, g, params, tx, devs, 2)
+    p1, o1, _, seen1 = run_steps(cfg1, g, params, tx, devs, 2)
     p4, _, s4, seen = run_steps(small_cfg(data=4), g, params, tx, devs, 4, every=(2,))
     mesh22 = sharding.make_mesh(config_lib.MeshConfig(data=2, fsdp=2))
     p22, o22 = sharding.place_params(jax.device_get(seen[2]), mesh22)  # saved from 4 devices
@@ -121,6 +122,11 @@ def equiv(out: Path, fsdp_step: bool = False) -> None:
         "devices": len(devs),
         "diff_data4": max_diff(p1, seen[2][0]),
         "diff_opt_data4": max_diff(o1, seen[2][1]),
+        "rel_metrics_data4": max(
+            abs(float(seen1[f"metrics{i}"][k]) / float(seen[f"metrics{i}"][k]) - 1.0)
+            for i in range(2)
+            for k in ("loss", "grad_norm")
+        ),
         "param_scale": max(float(np.max(np.abs(np.asarray(x)))) for x in jax.tree.leaves(p1)),
         "moved": max_diff(params, p1),
         "cache_data4": s4._cache_size(),

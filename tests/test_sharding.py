@@ -47,6 +47,7 @@ def test_data_parallel_step_on_4_devices_matches_1_device(equiv):
     assert r["moved"] > 1e-3  # two AdamW steps moved the parameters ...
     assert r["diff_data4"] < 5e-5  # ... the same way on 1 and on 4 devices (float reassociation)
     assert r["diff_opt_data4"] < 5e-5
+    assert r["rel_metrics_data4"] < 1e-5  # loss and gradient norm of both steps
 
 
 def test_sharded_step_compiles_once(equiv):
