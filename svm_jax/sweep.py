@@ -1,0 +1,170 @@
+"""Sweeps in one compile: pretraining and closed-loop evaluation over (gates x seeds).
+
+The purejaxrl pattern: ``make_pretrain(cfg, graphdef)`` returns a pure
+``train(key, gates, demos) -> (params, metrics)`` (a ``lax.scan`` of eq. 6 BC
+steps whose batches are drawn inside the program from ``fold_in(key, step)``
+over device-resident demonstrations), so
+
+    sweep = jax.jit(jax.vmap(train, in_axes=(0, 0, None)))
+
+trains every shape-preserving ablation (``Gates``) for every seed in ONE
+compiled program; ``make_evaluate`` rolls all of them out on a split in one
+more. A shape-changing variant (the transformer decoder) is the same code
+built from another config: a second compile.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from svm_jax import agent, pretrain
+from svm_jax.config import Config
+from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
+from svm_jax.env import rollout
+from svm_jax.models import build
+from svm_jax.models.fusion import Gates
+
+
+class DemoArrays(NamedTuple):
+    """Demonstrations on device. obs fields [N, T, ...] (rgb uint8, depth float16 as stored);
+    actions [N, T, 7]; valid [N, T]; text tokens [N, L, d], mask [N, L]; weight [N]
+    (1 for the successful episodes, the ones trained on)."""
+
+    obs: PolicyObs
+    actions: jax.Array
+    valid: jax.Array
+    text_tokens: jax.Array
+    text_mask: jax.Array
+    weight: jax.Array
+
+
+def device_demos(data: dict[str, np.ndarray], table: Any) -> DemoArrays:
+    """``svm_jax.data.demos.load`` arrays + their instruction table -> DemoArrays."""
+    if not np.any(data["success"] > 0):
+        raise ValueError("demonstrations: no successful episode to train on")
+    obs = PolicyObs(*(jnp.asarray(data[k]) for k in POLICY_OBS))
+    return DemoArrays(obs, jnp.asarray(data["actions"], jnp.float32),
+                      jnp.asarray(data["valid"], jnp.float32), jnp.asarray(table.tokens),
+                      jnp.asarray(table.mask), jnp.asarray(data["success"] > 0, jnp.float32))  # fmt: skip
+
+
+def sample_batch(demos: DemoArrays, key: jax.Array, batch: int, window: int) -> pretrain.BCBatch:
+    """``batch`` windows of ``window`` steps (0 = whole episodes) from successful episodes,
+    each starting inside its episode's valid steps (as ``demos.batch_at``, drawn in JAX)."""
+    k_ep, k_start = jax.random.split(key)
+    n, t_all = demos.valid.shape
+    window = window or t_all
+    e = jax.random.choice(k_ep, n, (batch,), p=demos.weight / demos.weight.sum())
+    lengths = demos.valid.sum(1).astype(jnp.int32)[e]
+    top = jnp.maximum(lengths - window, 0) + 1
+    start = jnp.floor(jax.random.uniform(k_start, (batch,)) * top).astype(jnp.int32)
+    t = jnp.minimum(start[:, None] + jnp.arange(window)[None], t_all - 1)
+    take = lambda a: a[e[:, None], t]
+    obs = {k: take(getattr(demos.obs, k)).astype(jnp.float32) for k in POLICY_OBS}
+    obs["rgb"] = obs["rgb"] / 255.0
+    return pretrain.BCBatch(PolicyObs(**obs), take(demos.actions), take(demos.valid),
+                            demos.text_tokens[e], demos.text_mask[e])  # fmt: skip
+
+
+def graphdef_of(cfg: Config) -> nnx.GraphDef:
+    """The policy's graph definition for ``cfg``, without computing an initialisation."""
+    return nnx.split(nnx.eval_shape(lambda: build(cfg, nnx.Rngs(0))))[0]
+
+
+def init_params(cfg: Config, key: jax.Array) -> nnx.State:
+    """Fresh policy parameters from ``key`` (traceable: usable under vmap)."""
+    return nnx.split(build(cfg, nnx.Rngs(key)))[1]
+
+
+def make_pretrain(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None):
+    """``train(key, gates, demos) -> (params, metrics [steps])``: eq. 6 for ``steps``
+    (default ``train.bc_steps``) AdamW steps from an init drawn from ``key``."""
+    t = cfg.train
+    steps = t.bc_steps if steps is None else steps
+    tx = pretrain.make_optimizer(cfg)
+
+    def train(key: jax.Array, gates: Gates, demos: DemoArrays):
+        k_init, k_batch = jax.random.split(key)
+        params = init_params(cfg, k_init)
+
+        def update(carry, i):
+            params, opt = carry
+            batch = sample_batch(demos, jax.random.fold_in(k_batch, i), t.bc_batch, t.bc_window)
+            loss = lambda p: pretrain.bc_loss(graphdef, p, batch, gates, t.bc_nll_weight)
+            grads, m = jax.grad(loss, has_aux=True)(params)
+            updates, opt = tx.update(grads, opt, params)
+            m = m | {"grad_norm": optax.global_norm(grads)}
+            return (optax.apply_updates(params, updates), opt), m
+
+        (params, _), metrics = jax.lax.scan(update, (params, tx.init(params)), jnp.arange(steps))
+        return params, metrics
+
+    return train
+
+
+def make_sweep(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None):
+    """jit(vmap(train)) over a flat model axis: keys [M], gates Gates of [M]; demos shared."""
+    return jax.jit(jax.vmap(make_pretrain(cfg, graphdef, steps), in_axes=(0, 0, None)))
+
+
+def make_evaluate(env: Any, graphdef: nnx.GraphDef, steps: int):
+    """jit(evaluate(params [M, ...], gates [M], table, keys [E], variant) -> final metrics).
+
+    Every model rolls out (deterministic mean actions, recurrent decoder) on the same
+    E episode keys of ``variant``'s bank (common random numbers across variants).
+    Returns a dict of per-episode metrics [M, E] (success, spatial_error_cm, ...).
+    """
+    act = agent._policy_act(graphdef, False)  # policy_actor's act; its carry is built below
+    run = rollout.make_rollout(env, act, steps, record_obs=False)
+
+    def one(params, gates, table, keys, variant):
+        carry0 = ((params, table, gates), nnx.merge(graphdef, params).init_carry(1),
+                  jnp.zeros((7,), jnp.float32))  # fmt: skip
+        final, _ = run(keys, carry0, variant)
+        return final.metrics
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None)))
+
+
+def stack(trees: list[Any]) -> Any:
+    """Stack pytrees along a new leading axis."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def grid_inputs(variants: list[Gates], seeds: int, base_seed: int) -> tuple[jax.Array, Gates]:
+    """The flat (variant x seed) axis, variant-major: keys [V*S], gates Gates of [V*S].
+
+    Seed s has the key ``key(base_seed + s)`` in every variant: variants of one seed
+    share their initialisation and batch draws (a paired comparison)."""
+    keys = jnp.stack([jax.random.key(base_seed + s) for s in range(seeds)])
+    keys = jnp.tile(keys, len(variants))
+    gates = stack([g for g in variants for _ in range(seeds)])
+    return keys, gates
+
+
+class CompileCounter:
+    """XLA backend compiles while active: ``with CompileCounter() as c: ...``, then
+    ``c.count`` and ``c.seconds`` (their total duration)."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.count, self.seconds = 0, 0.0
+
+    def _listen(self, event: str, duration: float, **kwargs: Any) -> None:
+        if event == self.EVENT:
+            self.count += 1
+            self.seconds += duration
+
+    def __enter__(self) -> CompileCounter:
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        jax.monitoring.unregister_event_duration_listener(self._listen)
