@@ -1,7 +1,8 @@
 """The paper's Table 2: ablations of SpatialVLA-Mamba on the unseen split.
 
     python experiments/ablations.py --preset tiny --seeds 3 [--run RUN_DIR]
-        [--bc-steps N] [--episodes E] [--no-references] [--out experiments/results]
+        [--bc-steps N] [--episodes E] [--no-transformer] [--no-references]
+        [--out experiments/results]
 
 From a run directory's demonstrations and frozen text stack (``python -m
 svm_jax.train --phases demos,text``; default ``runs/<preset>``), it pretrains
@@ -152,6 +153,20 @@ def references(cfg, keys, bank, steps: int) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
+def transformer(cfg, seeds, demos, steps, env, table, keys, variant, res, timings) -> None:
+    """The transformer decoder x seeds: the same sweep code from another config."""
+    cfg_tf = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, decoder="transformer"))
+    full = [Gates.make()]
+    g_tf, p_tf, loss_tf, sec, nc = train_variants(cfg_tf, full, seeds, demos, steps)
+    timings["pretrain, transformer x seeds (second program)"] = took(sec, nc)
+    print(f"pretrain transformer: {took(sec, nc)}", flush=True)
+    _, g1 = sweep.grid_inputs(full, seeds, cfg.seed)
+    m, sec, nc = evaluate_models(env, g_tf, p_tf, g1, table, keys, variant, cfg.env.episode_steps)
+    timings["unseen eval, transformer x seeds"] = took(sec, nc)
+    res[TRANSFORMER] = {"success": 100.0 * m["success"].mean(-1),
+                        "spatial_error_cm": m["spatial_error_cm"].mean(-1)}  # fmt: skip
+
+
 # --------------------------------------------------------------------------- the table
 
 
@@ -169,7 +184,7 @@ def verdict(name: str, drop: np.ndarray, err_up: np.ndarray, cotrl_steps: int) -
         return f"hurts, as in the paper (paper ↓{paper:.1f})"
     if hurts_e:
         return f"success: no measurable drop (paper ↓{paper:.1f}); spatial error rises"
-    return f"does not hurt here: disagrees with the paper (paper ↓{paper:.1f})"
+    return f"no measurable drop (95 % CI includes 0): disagrees with the paper (paper ↓{paper:.1f})"
 
 
 def rows_from(res: dict[str, dict[str, np.ndarray]], cotrl_steps: int) -> list[dict]:
@@ -177,6 +192,10 @@ def rows_from(res: dict[str, dict[str, np.ndarray]], cotrl_steps: int) -> list[d
     full = res["Full model"]
     rows = []
     for name in ORDER + [n for n in res if n not in ORDER]:
+        if name not in res:
+            rows.append({"variant": name, "vs paper": "not run by this command (--no-transformer)",
+                         "_s": (math.nan, math.nan), "_e": (math.nan, math.nan)})  # fmt: skip
+            continue
         r = res[name]
         ref = name.endswith("(reference)")
         row = {"variant": name, "seeds": len(r["success"]),
@@ -253,6 +272,8 @@ def main(argv: list[str] | None = None) -> None:
         "--episodes", type=int, default=0, help="unseen episodes (0: train.eval_episodes)"
     )
     ap.add_argument("--no-references", action="store_true", help="skip the expert / random rows")
+    ap.add_argument("--no-transformer", action="store_true",
+                    help="skip the transformer swap-in (its two compiles); its row says so")  # fmt: skip
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args(argv)
     run_dir = Path(args.run or f"runs/{args.preset}")
@@ -297,16 +318,8 @@ def main(argv: list[str] | None = None) -> None:
     res[NO_COTRL] = res["Full model"]  # 0 CoT-RL steps: the same pretrained policy
 
     # 2. the transformer swap-in: the same code, another config (a second compile)
-    cfg_tf = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, decoder="transformer"))
-    full = [Gates.make()]
-    g_tf, p_tf, loss_tf, sec, nc = train_variants(cfg_tf, full, args.seeds, demos, steps)
-    timings["pretrain, transformer x seeds (second program)"] = took(sec, nc)
-    print(f"pretrain transformer: {took(sec, nc)}", flush=True)
-    _, g1 = sweep.grid_inputs(full, args.seeds, cfg.seed)
-    m, sec, nc = evaluate_models(env, g_tf, p_tf, g1, table, keys, variant, ep_steps)
-    timings["unseen eval, transformer x seeds"] = took(sec, nc)
-    res[TRANSFORMER] = {"success": 100.0 * m["success"].mean(-1),
-                        "spatial_error_cm": m["spatial_error_cm"].mean(-1)}  # fmt: skip
+    if not args.no_transformer:
+        transformer(cfg, args.seeds, demos, steps, env, table, keys, variant, res, timings)
 
     # 3. references on the same episodes
     if not args.no_references:
@@ -336,7 +349,7 @@ def main(argv: list[str] | None = None) -> None:
         f"shared by all variants); run: {run_dir} ({len(data['success'])} demonstrations, "
         f"{int((data['success'] > 0).sum())} successful)",
         f"- machine: {machine()}; commit: {head}; date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
-        f"- training: {steps} BC steps (eq. 6, batch {cfg.train.bc_batch}, window "
+        f"- training: {steps} BC steps (preset: {cfg.train.bc_steps}; eq. 6, batch {cfg.train.bc_batch}, window "
         f"{cfg.train.bc_window}) per model; **CoT-RL steps: {cotrl_steps}** (a vmapped MJX "
         "CoT-RL step per variant does not fit this machine's time budget), so every row is a "
         "pretrained policy and *w/o CoT-RL* equals the full model by construction",

@@ -2,7 +2,8 @@
 
 A tiny policy (ViT depth 1, ResNet blocks 1,1,1,1, one decoder layer) trains a
 few BC steps on synthetic demonstrations, so the default tests need no MJX
-compile; the closed-loop evaluation of the sweep is under ``slow``.
+compile and one compile of the BC program; what needs another compile (one
+(variant, seed) trained alone; the closed-loop MJX evaluation) is under ``slow``.
 """
 
 from __future__ import annotations
@@ -96,6 +97,7 @@ def test_variants_differ_and_seeds_differ(swept):
     assert not np.allclose(loss[0, 0], loss[0, 1])  # seeds: other init and batches
 
 
+@pytest.mark.slow  # a second compile of the BC program: minutes on 2 shared cores
 def test_vmapped_run_equals_training_one_alone(setup, swept):
     graphdef, demos = setup
     _, (params, metrics), _, _ = swept
@@ -120,3 +122,34 @@ def test_batches_come_from_successful_episodes_inside_their_valid_steps(setup):
         assert not hit[3]
     assert np.all(np.asarray(b.valid)[:, 0] == 1.0)  # windows start inside the episode
     assert float(np.asarray(b.obs.rgb).max()) <= 1.0
+
+
+@pytest.mark.slow
+def test_evaluation_of_stacked_models_is_one_program_and_matches_one_alone(setup):
+    """MJX: two stacked policies roll out on the same episodes in one compiled program;
+    model 1's metrics equal rolling it out alone with the evaluator's actor."""
+    from svm_jax import agent
+    from svm_jax.env import rollout, tabletop
+
+    graphdef, _ = setup
+    env = tabletop.make("unseen", cfg=dataclasses.replace(CFG.env, task_bank_size=8), seed=1)
+    bank, variant = env.condition()
+    rng = np.random.default_rng(1)
+    n, length = len(bank.instructions), 8
+    table = Instructions(
+        jnp.asarray(rng.normal(size=(n, length, CFG.text.d_model)), jnp.float32),
+        jnp.ones((n, length), jnp.float32),
+        jnp.zeros((n, 4)),
+    )
+    params = sweep.stack([sweep.init_params(CFG, jax.random.key(s)) for s in range(2)])
+    gates = sweep.stack([Gates.make(), Gates.make(use_depth=0.0)])
+    keys = jax.random.split(jax.random.key(5), 2)
+    ev = sweep.make_evaluate(env, graphdef, steps=6)
+    with sweep.CompileCounter() as cc:
+        m = ev(params, gates, table, keys, variant)
+    assert cc.count == 1 and m["spatial_error_cm"].shape == (2, 2)
+    p1 = jax.tree.map(lambda a: a[1], params)
+    act, c0 = agent.policy_actor(graphdef, p1, table, Gates.make(use_depth=0.0))
+    final, _ = jax.jit(rollout.make_rollout(env, act, 6, record_obs=False))(keys, c0, variant)
+    np.testing.assert_allclose(m["spatial_error_cm"][1], final.metrics["spatial_error_cm"],
+                               rtol=1e-4, atol=1e-3)  # fmt: skip
