@@ -257,6 +257,10 @@ class CotrlConfig:
     """Control steps the policy runs (mean actions) before the beam search starts."""
     ppo_epochs: int = 2
     """Gradient steps on each batch of candidates."""
+    advantage: str = "gae"
+    """gae: GAE over each candidate's steps with the policy's value head (terminal reward);
+    group: R_k minus the mean over the K candidates of the same world, divided by their
+    std (every step of a candidate shares it; no critic, the value loss is off)."""
     clip_eps: float = 0.2
     value_coef: float = 0.5
     entropy_coef: float = 0.01
@@ -491,6 +495,7 @@ _CHOICES = {
     "text.encoder": ("t5", "clip"),
     "text.feed_forward": ("relu", "gated-gelu"),
     "model.decoder": ("mamba", "transformer"),
+    "cotrl.advantage": ("gae", "group"),
 }
 
 

@@ -93,3 +93,14 @@ def test_optimizer_is_adamw_on_gradients_clipped_to_norm_one():
     got, want, raw = run(ppo.make_optimizer(cfg), grads), run(ref, clipped), run(ref, grads)
     np.testing.assert_allclose(got[1], want[1], rtol=1e-5)
     assert not np.allclose(raw[1], want[1], rtol=1e-3)
+
+
+def test_group_advantages_by_hand():
+    """R = (1, 2, 3, 6): mean 3, population std sqrt(3.5); every step shares its candidate's."""
+    r = jnp.array([[1.0, 2.0, 3.0, 6.0], [5.0, 5.0, 5.0, 5.0]])
+    adv = np.asarray(ppo.group_advantages(r, 3))
+    assert adv.shape == (2, 4, 3)
+    s = np.sqrt(3.5)
+    np.testing.assert_allclose(adv[0, :, 0], [-2 / s, -1 / s, 0.0, 3 / s], rtol=1e-6)
+    np.testing.assert_array_equal(adv[0, :, 0], adv[0, :, 2])
+    np.testing.assert_array_equal(adv[1], 0.0)  # equal rewards: no preference

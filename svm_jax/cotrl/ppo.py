@@ -99,6 +99,18 @@ def normalize_advantages(adv: jax.Array, mask: jax.Array | None = None) -> jax.A
     return (adv - mean) / (std + 1e-8)
 
 
+def group_advantages(rewards: jax.Array, steps: int) -> jax.Array:
+    """Group-relative advantages: rewards [B, K] of K candidates per world ->
+    (R - mean_K R) / (std_K R + 1e-8) broadcast over each candidate's steps [B, K, T].
+
+    The K candidates of one world share its start, so their mean is the baseline
+    a critic would estimate (no value head needed)."""
+    mean = jnp.mean(rewards, axis=-1, keepdims=True)
+    std = jnp.std(rewards, axis=-1, keepdims=True)
+    adv = (rewards - mean) / (std + 1e-8)
+    return jnp.broadcast_to(adv[..., None], (*rewards.shape, steps))
+
+
 class PPOTerms(NamedTuple):
     """What the loss needs, any common shape [...]: new and old log-probs, advantages,
     new values, returns, entropies, and a validity mask."""
@@ -112,14 +124,19 @@ class PPOTerms(NamedTuple):
     mask: jax.Array
 
 
-def ppo_loss(terms: PPOTerms, cfg: CotrlConfig) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """-L_RL (eq. 11) + value_coef * L_V - entropy_coef * H; metrics of every term."""
+def ppo_loss(
+    terms: PPOTerms, cfg: CotrlConfig, use_value: bool = True
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """-L_RL (eq. 11) + value_coef * L_V - entropy_coef * H; metrics of every term.
+
+    ``use_value`` False drops L_V from the loss (group advantages have no critic);
+    it is still reported."""
     pl, pm = clipped_surrogate(
         terms.log_prob, terms.old_log_prob, terms.advantages, cfg.clip_eps, terms.mask
     )
     vl, vm = value_loss(terms.values, terms.returns, terms.mask)
     ent = _mean(terms.entropy, terms.mask)
-    loss = pl + cfg.value_coef * vl - cfg.entropy_coef * ent
+    loss = pl + (cfg.value_coef if use_value else 0.0) * vl - cfg.entropy_coef * ent
     return loss, {**pm, **vm, "entropy": ent, "loss": loss}
 
 

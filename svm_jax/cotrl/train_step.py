@@ -138,7 +138,9 @@ def make_steps(
         return reward.reward(emb, goal[:, None], m["success"], m["spatial_error_cm"] / 100.0, c)
 
     def advantages(out, r):
-        """GAE over each candidate's T steps (terminal reward): advantages, returns [B, K, T]."""
+        """Advantages and returns [B, K, T] (``cotrl.advantage``; see CotrlConfig)."""
+        if c.advantage == "group":
+            return ppo.group_advantages(r, t), jnp.broadcast_to(r[..., None], (b, k, t))
         tm_ = lambda a: jnp.moveaxis(a.reshape(b * k, t), 1, 0)  # [T, B*K]
         rewards = jnp.zeros((t, b * k)).at[-1].set(r.reshape(-1))
         dones = jnp.zeros((t, b * k)).at[-1].set(1.0)
@@ -154,10 +156,10 @@ def make_steps(
             c.min_log_std,
         )  # fmt: skip
         logp, value, ent = jax.vmap(one)(out.obs, out.actions, tt, tm, carry, prev)
-        terms = ppo.PPOTerms(
-            logp, out.log_probs, ppo.normalize_advantages(adv), value, ret, ent, jnp.ones_like(logp)
-        )
-        return ppo.ppo_loss(terms, c)
+        if c.advantage == "gae":
+            adv = ppo.normalize_advantages(adv)
+        terms = ppo.PPOTerms(logp, out.log_probs, adv, value, ret, ent, jnp.ones_like(logp))
+        return ppo.ppo_loss(terms, c, use_value=c.advantage == "gae")
 
     def candidates(params, frozen: Frozen, key: jax.Array):
         """Reset B worlds, run the prefix, propose K candidates each and score them."""
