@@ -27,11 +27,20 @@ def state_env():
 
 
 @pytest.fixture(scope="session")
-def env_fns(state_env):
-    """(jit(reset), jit(step)) of ``state_env``: one compile each per session."""
+def reset_in(state_env):
+    """jit(state_env.reset_in): reset from any ``tabletop.Variant`` (one compile)."""
     import jax
 
-    return jax.jit(state_env.reset), jax.jit(state_env.step)
+    return jax.jit(state_env.reset_in)
+
+
+@pytest.fixture(scope="session")
+def env_fns(state_env, reset_in):
+    """(reset, jit(step)) of ``state_env``; reset(key) is ``reset_in`` on the env's own
+    variant, so the variant tests share its compile."""
+    import jax
+
+    return (lambda key: reset_in(state_env.variant, key)), jax.jit(state_env.step)
 
 
 @pytest.fixture(scope="session")

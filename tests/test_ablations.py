@@ -76,6 +76,7 @@ def swept(setup):
     return run, out, first.count, second.count
 
 
+@pytest.mark.slow  # one compile of the vmapped BC program: ~3 min on 2 cores
 def test_one_compile_for_all_shape_preserving_variants_and_seeds(swept):
     run, (params, metrics), first, second = swept
     assert run._cache_size() == 1  # one executable for 5 variants x 2 seeds (and new keys)
@@ -86,6 +87,7 @@ def test_one_compile_for_all_shape_preserving_variants_and_seeds(swept):
     assert np.all(np.isfinite(metrics["loss"]))
 
 
+@pytest.mark.slow  # shares the sweep's compile
 def test_variants_differ_and_seeds_differ(swept):
     _, (params, metrics), _, _ = swept
     loss = np.asarray(metrics["loss"]).reshape(len(VARIANTS), SEEDS, -1)

@@ -27,9 +27,9 @@ def test_condition_samples_a_bank_of_the_same_shape(state_env, conditions):
     np.testing.assert_allclose(np.asarray(noisy.noise()), [0.2, 0.0, 0.5])
 
 
-def test_one_compiled_reset_runs_every_condition(state_env, conditions):
+def test_one_compiled_reset_runs_every_condition(reset_in, conditions):
     (own_bank, own), (busy_bank, busy), noisy = conditions
-    reset = jax.jit(state_env.reset_in)
+    reset = reset_in  # the session's, also behind env_fns: compiled once for all of them
     key = jax.random.key(3)
     for bank, variant in ((own_bank, own), (busy_bank, busy), (own_bank, noisy)):
         ep = reset(variant, key).info["ep"]
