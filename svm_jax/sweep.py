@@ -120,7 +120,7 @@ def make_evaluate(env: Any, graphdef: nnx.GraphDef, steps: int):
     E episode keys of ``variant``'s bank (common random numbers across variants).
     Returns a dict of per-episode metrics [M, E] (success, spatial_error_cm, ...).
     """
-    act = agent._policy_act(graphdef, False)  # policy_actor's act; its carry is built below
+    act = agent.policy_act(graphdef, False)  # policy_actor's act; its carry is built below
     run = rollout.make_rollout(env, act, steps, record_obs=False)
 
     def one(params, gates, table, keys, variant):
