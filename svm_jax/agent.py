@@ -76,13 +76,11 @@ def policy_actor(
         nnx.merge(graphdef, params).init_carry(1),
         jnp.zeros((7,), jnp.float32),
     )
-    return policy_act(graphdef, stochastic), carry0
+    return _policy_act(graphdef, stochastic), carry0
 
 
 @functools.cache
-def policy_act(graphdef: nnx.GraphDef, stochastic: bool) -> rollout.ActFn:
-    """The act function of ``policy_actor`` (one per graphdef and mode; carry documented there)."""
-
+def _policy_act(graphdef: nnx.GraphDef, stochastic: bool) -> rollout.ActFn:
     def act(state, carry, key):
         (params, table, gates), dec, prev = carry
         policy = nnx.merge(graphdef, params)

@@ -92,6 +92,23 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     )
 
 
+def bc_update(
+    graphdef: nnx.GraphDef,
+    tx: optax.GradientTransformation,
+    params: nnx.State,
+    opt_state: Any,
+    batch: BCBatch,
+    gates: Gates,
+    nll_weight: float,
+) -> tuple[nnx.State, Any, dict[str, jax.Array]]:
+    """One AdamW step on ``bc_loss``: (params, opt_state, metrics incl. grad_norm)."""
+    loss = lambda p: bc_loss(graphdef, p, batch, gates, nll_weight)
+    grads, m = jax.grad(loss, has_aux=True)(params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    m = m | {"grad_norm": optax.global_norm(grads)}
+    return optax.apply_updates(params, updates), opt_state, m
+
+
 def make_bc_step(
     cfg: Config, graphdef: nnx.GraphDef, tx: optax.GradientTransformation, mesh: Mesh | None = None
 ):
@@ -106,12 +123,8 @@ def make_bc_step(
 
     def step(params: nnx.State, opt_state: Any, batch: BCBatch):
         batch = sharding.constrain_batch(batch, mesh)
-        grads, m = jax.grad(lambda p: bc_loss(graphdef, p, batch, gates, w), has_aux=True)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        m = m | {"grad_norm": optax.global_norm(grads)}
-        params, opt_state = sharding.constrain_params(
-            (optax.apply_updates(params, updates), opt_state), mesh
-        )
+        params, opt_state, m = bc_update(graphdef, tx, params, opt_state, batch, gates, w)
+        params, opt_state = sharding.constrain_params((params, opt_state), mesh)
         return params, opt_state, m
 
     return jax.jit(step, donate_argnums=(0, 1))

@@ -20,7 +20,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import nnx
 
 from svm_jax import agent, pretrain
@@ -96,11 +95,10 @@ def make_pretrain(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None)
         def update(carry, i):
             params, opt = carry
             batch = sample_batch(demos, jax.random.fold_in(k_batch, i), t.bc_batch, t.bc_window)
-            loss = lambda p: pretrain.bc_loss(graphdef, p, batch, gates, t.bc_nll_weight)
-            grads, m = jax.grad(loss, has_aux=True)(params)
-            updates, opt = tx.update(grads, opt, params)
-            m = m | {"grad_norm": optax.global_norm(grads)}
-            return (optax.apply_updates(params, updates), opt), m
+            params, opt, m = pretrain.bc_update(
+                graphdef, tx, params, opt, batch, gates, t.bc_nll_weight
+            )
+            return (params, opt), m
 
         (params, _), metrics = jax.lax.scan(update, (params, tx.init(params)), jnp.arange(steps))
         return params, metrics
@@ -120,13 +118,10 @@ def make_evaluate(env: Any, graphdef: nnx.GraphDef, steps: int):
     E episode keys of ``variant``'s bank (common random numbers across variants).
     Returns a dict of per-episode metrics [M, E] (success, spatial_error_cm, ...).
     """
-    act = agent.policy_act(graphdef, False)  # policy_actor's act; its carry is built below
-    run = rollout.make_rollout(env, act, steps, record_obs=False)
 
     def one(params, gates, table, keys, variant):
-        carry0 = ((params, table, gates), nnx.merge(graphdef, params).init_carry(1),
-                  jnp.zeros((7,), jnp.float32))  # fmt: skip
-        final, _ = run(keys, carry0, variant)
+        act, carry0 = agent.policy_actor(graphdef, params, table, gates)
+        final, _ = rollout.make_rollout(env, act, steps, record_obs=False)(keys, carry0, variant)
         return final.metrics
 
     return jax.jit(jax.vmap(one, in_axes=(0, 0, None, None, None)))
