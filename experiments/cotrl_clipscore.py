@@ -1,13 +1,18 @@
 """Does CoT-RL raise the CLIPScore reward? From a run's behaviour-cloned policy, per seed:
 
     python experiments/cotrl_clipscore.py --run RUN_DIR [--seeds 0,1,2] [--steps 10]
-                                          [--eval-keys 4] [--set section.field=V ...]
+                                          [--eval-keys 4] [--fixed] [--set section.field=V ...]
 
 1. mean CLIPScore of the pretrained policy's beam candidates on ``--eval-keys``
    fixed keys (``score_step``: rollout, beam search in MJX, summarize, reward; no
    update);
 2. ``--steps`` compiled CoT-RL ``train_step``s from it (keys from the seed);
 3. the same measurement on the same keys.
+
+With ``--fixed`` each seed trains on ONE fixed key (the same B worlds and the same
+sampling noise at every step) and the measurement is the step's own pre-update
+CLIPScore on that key, before the first and after the last update: a paired,
+low-variance check of the update's direction (no score program is compiled).
 
 Prints one JSON line per seed ({"seed", "before", "after", "delta", ...}) and a
 summary line with the mean delta and its 95 % interval over seeds. The run's
@@ -36,7 +41,9 @@ from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
 
 
-def measure(run: Path, seeds: list[int], steps: int, eval_keys: int, overrides: list[str]):
+def measure(
+    run: Path, seeds: list[int], steps: int, eval_keys: int, overrides: list[str], fixed: bool
+):
     """Yields one dict per seed (see the module docstring)."""
     cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
     cfg = config_lib.apply_overrides(cfg, overrides)
@@ -53,6 +60,19 @@ def measure(run: Path, seeds: list[int], steps: int, eval_keys: int, overrides: 
     def mean_score(params):
         return float(np.mean([float(score(params, frozen, k)["clip_score"]) for k in keys]))
 
+    if fixed:
+        for seed in seeds:
+            t0, key = time.time(), jax.random.fold_in(jax.random.key(seed), 0)
+            ts = train_step.init_train_state(jax.tree.map(lambda a: a.copy(), params0), tx)
+            curve = []
+            for _ in range(steps + 1):  # metric i: CLIPScore after i updates
+                ts, m = step(ts, frozen, key)
+                curve.append(float(m["clip_score"]))
+            yield {"seed": seed, "steps": steps, "fixed": True, "before": curve[0],
+                   "after": curve[-1], "delta": curve[-1] - curve[0],
+                   "curve": [round(v, 4) for v in curve], "seconds": round(time.time() - t0, 1),
+                   "device": jax.devices()[0].device_kind}  # fmt: skip
+        return
     before = mean_score(params0)
     for seed in seeds:
         t0 = time.time()
@@ -74,11 +94,12 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--eval-keys", type=int, default=4)
+    ap.add_argument("--fixed", action="store_true", help="train and measure on one fixed key")
     ap.add_argument("--set", nargs="*", default=[])
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     deltas = []
-    for row in measure(Path(args.run), seeds, args.steps, args.eval_keys, args.set):
+    for row in measure(Path(args.run), seeds, args.steps, args.eval_keys, args.set, args.fixed):
         print(json.dumps(row), flush=True)
         deltas.append(row["delta"])
     d = np.asarray(deltas)

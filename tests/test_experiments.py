@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"
@@ -120,3 +121,20 @@ def test_robustness_writes_tables_csv_and_plot_under_out(tmp_path, monkeypatch):
     assert len(rows) == 18 and {r["table"] for r in rows} == {"4", "5"}
     pol = [r for r in rows if r["policy"] == "policy"]
     assert all(float(r["success_pct"]) == 25.0 and r["episodes"] == "4" for r in pol)
+
+
+def test_bc_state_fits_and_refuses_too_few_successful_episodes():
+    bc = _script("bc_state")
+    rng = np.random.default_rng(0)
+    n, t, d = 6, 10, 5
+    data = {"S": rng.normal(size=(n, t, d)).astype(np.float32),
+            "V": np.ones((n, t), np.float32), "success": np.array([1, 0, 1, 1, 0, 1.0])}  # fmt: skip
+    data["A"] = np.tanh(data["S"] @ rng.normal(size=(d, 7))).astype(np.float32)
+    x, y = bc.demo_pairs(data, 4)
+    assert x.shape == (4 * t, d) and y.shape == (4 * t, 7)
+    np.testing.assert_array_equal(x[:t], data["S"][0])  # the first successful episodes
+    np.testing.assert_array_equal(x[t : 2 * t], data["S"][2])
+    params, mse, pairs = bc.fit(x, y, steps=300, seed=0)
+    assert pairs == 4 * t and mse < 0.1 * float(np.var(y))
+    with pytest.raises(ValueError, match="only 4 successful expert episodes; --sizes asks for 5"):
+        bc.demo_pairs(data, 5)

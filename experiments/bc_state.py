@@ -1,0 +1,252 @@
+"""How many demonstrations does behaviour cloning need here, given perfect state?
+
+    python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
+        [--eval-episodes 32] [--steps 3000] [--commanded] [--cache FILE]
+        [--out experiments/results]
+
+The learnability ceiling of the tabletop for behaviour cloning, without perception:
+the scripted expert runs in ``obs_mode="state"`` (proprioception, every object's
+pose, the current task's encoding: what the full policy must infer from pixels,
+boxes and text), and an MLP (3 x 256, GELU) is fitted to its actions by MSE on the
+first N successful episodes, for each N of ``--sizes``. Every MLP is then rolled out
+closed-loop on the same ``--eval-episodes`` fresh seen-split episodes; one compiled
+rollout serves all of them (the MLP's parameters are the actor's carry).
+
+``--commanded`` appends the controller's commanded pose (the hand target's offset
+from the hand, over the 5 cm leash, and the target rotation's first two columns),
+which the expert steers and the observation otherwise lacks; it writes
+``bc_state_commanded_<preset>.*``.
+
+``--dagger I`` then runs I rounds of DAgger from the largest size: the current MLP
+drives ``--batch`` new episodes while the expert labels every visited state, the
+labelled states join the training set, the MLP is refitted and evaluated.
+
+The full VLA policy sees less than this MLP (no object identities, no 3-D object
+positions, no task encoding), so its success with N demonstrations is, at best,
+about this one's. Writes ``bc_state_<preset>.md`` / ``.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import time
+from pathlib import Path
+
+from svm_jax.xla_flags import set_mjx_cpu_flags
+
+set_mjx_cpu_flags()  # before jax is imported
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+import provenance  # noqa: E402
+
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.data import demos  # noqa: E402
+from svm_jax.env import expert as expert_lib  # noqa: E402
+from svm_jax.env import rollout, tabletop  # noqa: E402
+
+GEN_SEED, EVAL_SEED = 100, 999
+
+
+class CommandedStateEnv(tabletop.TabletopEnv):
+    """The state vector plus the controller's commanded pose (``--commanded``)."""
+
+    def _state_vector(self, d, ep, pos):
+        ee = d.site_xpos[self.site]
+        cmd = [
+            (ep.target_pos - ee) / tabletop.TARGET_LEASH,
+            ep.target_rot[:, 0],
+            ep.target_rot[:, 1],
+        ]
+        return jnp.concatenate([super()._state_vector(d, ep, pos), *cmd]).astype(jnp.float32)
+
+
+def generate(env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int) -> dict:
+    """Expert episodes in state mode: S [N, T, D], A [N, T, 7], V [N, T], success [N]."""
+    act, carry0 = demos.expert_actor(env)
+    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=True))
+    out: dict[str, list] = {"S": [], "A": [], "V": [], "success": []}
+    t0 = time.time()
+    for i in range(-(-episodes // batch)):
+        final, traj = run(jax.random.split(jax.random.PRNGKey(GEN_SEED + i), batch), carry0)
+        for k, v in (("S", traj.obs), ("A", traj.action), ("V", traj.valid)):
+            out[k].append(np.asarray(v))
+        out["success"].append(np.asarray(final.metrics["success"]))
+        print(f"  expert {(i + 1) * batch}/{episodes}: {time.time() - t0:.0f} s", flush=True)
+    return {k: np.concatenate(v)[:episodes] for k, v in out.items()}
+
+
+def mlp_init(key: jax.Array, sizes: list[int]) -> list[tuple[jax.Array, jax.Array]]:
+    keys = jax.random.split(key, len(sizes) - 1)
+    return [
+        (jax.random.normal(k, (a, b)) * np.sqrt(2.0 / a), jnp.zeros(b))
+        for k, a, b in zip(keys, sizes[:-1], sizes[1:], strict=True)
+    ]
+
+
+def mlp(layers: list, x: jax.Array) -> jax.Array:
+    for w, b in layers[:-1]:
+        x = jax.nn.gelu(x @ w + b)
+    w, b = layers[-1]
+    return x @ w + b
+
+
+def demo_pairs(data: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(states, actions) of the valid steps of the first n successful episodes."""
+    eps = np.flatnonzero(data["success"] > 0)[:n]
+    if len(eps) < n:
+        raise ValueError(f"only {len(eps)} successful expert episodes; --sizes asks for {n}")
+    keep = data["V"][eps] > 0
+    return data["S"][eps][keep], data["A"][eps][keep]
+
+
+def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, float, int]:
+    """The MLP fitted on (x, y) pairs: (params, final MSE, pairs)."""
+    mu, sd = x.mean(0), x.std(0) + 1e-3
+    tx = optax.adam(1e-3)
+    net = mlp_init(jax.random.PRNGKey(seed), [x.shape[1], 256, 256, 256, y.shape[1]])
+
+    @jax.jit
+    def update(net, opt, xb, yb):
+        loss = lambda p: jnp.mean((mlp(p, (xb - mu) / sd) - yb) ** 2)
+        value, grads = jax.value_and_grad(loss)(net)
+        updates, opt = tx.update(grads, opt)
+        return optax.apply_updates(net, updates), opt, value
+
+    opt, rng = tx.init(net), np.random.default_rng(seed)
+    for _ in range(steps):
+        j = rng.integers(0, len(x), 512)
+        net, opt, value = update(net, opt, x[j], y[j])
+    return {"net": net, "mu": jnp.asarray(mu), "sd": jnp.asarray(sd)}, float(value), len(x)
+
+
+def make_dagger_rollout(env: tabletop.TabletopEnv, steps: int):
+    """jit(run(keys [E], params) -> (states [E, T, D], expert labels [E, T, 7], valid [E, T])):
+    the MLP drives, the expert's state machine runs alongside on the same states and
+    labels every step with the action it would take (DAgger, Ross et al. 2011)."""
+    ex = expert_lib.Expert(env)
+
+    def one(key, params):
+        state = env.reset_in(env.variant, key)
+
+        def body(c, _):
+            state, es, alive = c
+            label, es = ex.act(state, es)
+            a = jnp.clip(mlp(params["net"], (state.obs - params["mu"]) / params["sd"]), -1, 1)
+            nxt = env.step(state, a)
+            return (nxt, es, alive * (1.0 - nxt.done)), (state.obs, label, alive)
+
+        _, out = jax.lax.scan(body, (state, expert_lib.init(), jnp.ones(())), None, steps)
+        return out
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+
+def ci(v: np.ndarray) -> tuple[float, float]:
+    """Mean and 1.96 standard errors over episodes."""
+    return float(v.mean()), float(1.96 * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--episodes", type=int, default=128, help="expert episodes generated")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--sizes", default="8,32,128", help="successful episodes per MLP")
+    ap.add_argument("--eval-episodes", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
+    ap.add_argument("--commanded", action="store_true", help="add the commanded pose")
+    ap.add_argument(
+        "--dagger",
+        type=int,
+        default=0,
+        help="DAgger iterations after the last size (--batch episodes each)",
+    )
+    ap.add_argument("--cache", default="", help="npz of generated episodes (read if present)")
+    ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+
+    cfg = dataclasses.replace(config_lib.get_preset(args.preset).env, obs_mode="state")
+    env = (CommandedStateEnv if args.commanded else tabletop.TabletopEnv)(cfg, "seen", seed=0)
+    steps = env.cfg.episode_steps
+    cache = Path(args.cache) if args.cache else None
+    if cache and cache.exists():
+        with np.load(cache) as z:
+            data = {k: z[k] for k in z.files}
+        print(f"expert episodes from {cache}", flush=True)
+    else:
+        data = generate(env, args.episodes, args.batch, steps)
+        if cache:
+            np.savez(cache, **data)
+    expert = ci(data["success"])
+    n_ok = int(data["success"].sum())
+    sizes = [n for n in sizes if n <= n_ok] or [n_ok]
+
+    def act(state, carry, key):
+        del key
+        return jnp.clip(mlp(carry["net"], (state.obs - carry["mu"]) / carry["sd"]), -1, 1), carry
+
+    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=False))
+    keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), args.eval_episodes)
+    rows = []
+
+    def evaluate(params, mse, pairs, label):
+        t0 = time.time()
+        final, _ = run(keys, params)
+        m = {k: np.asarray(v) for k, v in final.metrics.items()}
+        s, e = ci(m["success"]), ci(m["spatial_error_cm"])
+        rows.append({"demos": label, "pairs": pairs, "train_mse": round(mse, 4),
+                     "success": round(100 * s[0], 1), "success_ci": round(100 * s[1], 1),
+                     "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
+                     "seconds": round(time.time() - t0)})  # fmt: skip
+        print(rows[-1], flush=True)
+
+    for n in sizes:
+        x, y = demo_pairs(data, n)
+        evaluate(*fit(x, y, args.steps, seed=0), str(n))
+    if args.dagger:
+        dagger = make_dagger_rollout(env, steps)
+        x, y = demo_pairs(data, sizes[-1])
+        params, _, _ = fit(x, y, args.steps, seed=0)
+        for it in range(1, args.dagger + 1):
+            k = jax.random.fold_in(jax.random.PRNGKey(GEN_SEED + 7919), it)
+            s_, l_, v_ = (np.asarray(a) for a in dagger(jax.random.split(k, args.batch), params))
+            x, y = np.concatenate([x, s_[v_ > 0]]), np.concatenate([y, l_[v_ > 0]])
+            params, mse, pairs = fit(x, y, args.steps, seed=0)
+            evaluate(params, mse, pairs, f"{sizes[-1]} + DAgger {it} x {args.batch}")
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = out / f"bc_state_{'commanded_' if args.commanded else ''}{args.preset}"
+    with open(stem.with_suffix(".csv"), "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    lines = [
+        provenance.header(
+            f"Behaviour cloning from perfect state{' + commanded pose' if args.commanded else ''}, preset {args.preset}",
+            args.preset,
+        ),
+        f"- expert: {args.episodes} seen-split episodes in state mode, success "
+        f"{100 * expert[0]:.1f} ± {100 * expert[1]:.1f} %; an MLP (3 x 256) per row, fitted by "
+        f"MSE ({args.steps} Adam steps, batch 512) on the first N successful episodes",
+        f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "
+        "every row, mean actions; cells are mean ± 95 % (1.96 standard errors over episodes)",
+        "",
+        "| demonstrations | state-action pairs | train MSE | seen success % | spatial error cm |",
+        "|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['demos']} | {r['pairs']} | {r['train_mse']} | {r['success']} ± "
+                     f"{r['success_ci']} | {r['spatial_error_cm']} ± {r['spatial_error_ci']} |")  # fmt: skip
+    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {stem}.md / .csv")
+
+
+if __name__ == "__main__":
+    main()
