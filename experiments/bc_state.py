@@ -48,6 +48,7 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
+from svm_jax.evaluate import ci95  # noqa: E402
 
 GEN_SEED, EVAL_SEED = 100, 999
 
@@ -104,23 +105,37 @@ def demo_pairs(data: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     return data["S"][eps][keep], data["A"][eps][keep]
 
 
-def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, float, int]:
-    """The MLP fitted on (x, y) pairs: (params, final MSE, pairs)."""
-    mu, sd = x.mean(0), x.std(0) + 1e-3
-    tx = optax.adam(1e-3)
-    net = mlp_init(jax.random.PRNGKey(seed), [x.shape[1], 256, 256, 256, y.shape[1]])
+def mlp_action(params: dict, obs: jax.Array) -> jax.Array:
+    """The fitted MLP's action for a state vector (normalised as in training), in [-1, 1]."""
+    return jnp.clip(mlp(params["net"], (obs - params["mu"]) / params["sd"]), -1.0, 1.0)
 
-    @jax.jit
-    def update(net, opt, xb, yb):
-        loss = lambda p: jnp.mean((mlp(p, (xb - mu) / sd) - yb) ** 2)
+
+_ADAM = optax.adam(1e-3)
+
+
+@jax.jit
+def _fit_steps(net, opt, x, y, idx, mu, sd):
+    """Adam steps on the MSE over batches x[idx[i]], y[idx[i]]: one scan, one compile per
+    data shape. Returns (net, last batch's MSE)."""
+
+    def update(c, j):
+        net, opt = c
+        loss = lambda p: jnp.mean((mlp(p, (x[j] - mu) / sd) - y[j]) ** 2)
         value, grads = jax.value_and_grad(loss)(net)
-        updates, opt = tx.update(grads, opt)
-        return optax.apply_updates(net, updates), opt, value
+        updates, opt = _ADAM.update(grads, opt)
+        return (optax.apply_updates(net, updates), opt), value
 
-    opt, rng = tx.init(net), np.random.default_rng(seed)
-    for _ in range(steps):
-        j = rng.integers(0, len(x), 512)
-        net, opt, value = update(net, opt, x[j], y[j])
+    (net, _), values = jax.lax.scan(update, (net, opt), idx)
+    return net, values[-1]
+
+
+def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, float, int]:
+    """The MLP fitted on (x, y) pairs (batches of 512 drawn with numpy's rng from seed):
+    (params, final batch MSE, pairs)."""
+    mu, sd = x.mean(0), x.std(0) + 1e-3
+    net = mlp_init(jax.random.PRNGKey(seed), [x.shape[1], 256, 256, 256, y.shape[1]])
+    idx = np.random.default_rng(seed).integers(0, len(x), (steps, 512))
+    net, value = _fit_steps(net, _ADAM.init(net), x, y, idx, mu, sd)
     return {"net": net, "mu": jnp.asarray(mu), "sd": jnp.asarray(sd)}, float(value), len(x)
 
 
@@ -136,19 +151,13 @@ def make_dagger_rollout(env: tabletop.TabletopEnv, steps: int):
         def body(c, _):
             state, es, alive = c
             label, es = ex.act(state, es)
-            a = jnp.clip(mlp(params["net"], (state.obs - params["mu"]) / params["sd"]), -1, 1)
-            nxt = env.step(state, a)
+            nxt = env.step(state, mlp_action(params, state.obs))
             return (nxt, es, alive * (1.0 - nxt.done)), (state.obs, label, alive)
 
         _, out = jax.lax.scan(body, (state, expert_lib.init(), jnp.ones(())), None, steps)
         return out
 
     return jax.jit(jax.vmap(one, in_axes=(0, None)))
-
-
-def ci(v: np.ndarray) -> tuple[float, float]:
-    """Mean and 1.96 standard errors over episodes."""
-    return float(v.mean()), float(1.96 * v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else 0.0
 
 
 def main() -> None:
@@ -183,13 +192,13 @@ def main() -> None:
         data = generate(env, args.episodes, args.batch, steps)
         if cache:
             np.savez(cache, **data)
-    expert = ci(data["success"])
+    expert = ci95(data["success"])
     n_ok = int(data["success"].sum())
     sizes = [n for n in sizes if n <= n_ok] or [n_ok]
 
     def act(state, carry, key):
         del key
-        return jnp.clip(mlp(carry["net"], (state.obs - carry["mu"]) / carry["sd"]), -1, 1), carry
+        return mlp_action(carry, state.obs), carry
 
     run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=False))
     keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), args.eval_episodes)
@@ -199,7 +208,7 @@ def main() -> None:
         t0 = time.time()
         final, _ = run(keys, params)
         m = {k: np.asarray(v) for k, v in final.metrics.items()}
-        s, e = ci(m["success"]), ci(m["spatial_error_cm"])
+        s, e = ci95(m["success"]), ci95(m["spatial_error_cm"])
         rows.append({"demos": label, "pairs": pairs, "train_mse": round(mse, 4),
                      "success": round(100 * s[0], 1), "success_ci": round(100 * s[1], 1),
                      "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),

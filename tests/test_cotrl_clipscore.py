@@ -31,7 +31,8 @@ RISE = ["cotrl.num_envs=8", "cotrl.beam_width=8", "cotrl.beam_samples=8",
 STEPS = 20
 MARGIN = 0.05
 """CLIPScore units (w = 2.5 scale). The fixed key makes the measurement deterministic:
-an update that changes nothing gives exactly 0, a sign-flipped one a fall."""
+an update that changes nothing gives exactly 0, so a rise above the margin needs one
+that moves the policy toward higher-scoring candidates."""
 
 
 @pytest.mark.slow
