@@ -1,7 +1,8 @@
 """How many demonstrations does behaviour cloning need here, given perfect state?
 
     python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
-        [--eval-episodes 32] [--steps 3000] [--commanded] [--cache FILE]
+        [--eval-episodes 32] [--steps 3000] [--commanded] [--holdout 8]
+        [--features raw|relative] [--families F1,F2] [--cache FILE]
         [--out experiments/results]
 
 The learnability ceiling of the tabletop for behaviour cloning, without perception:
@@ -21,6 +22,19 @@ which the expert steers and the observation otherwise lacks; it writes
 drives ``--batch`` new episodes while the expert labels every visited state, the
 labelled states join the training set, the MLP is refitted and evaluated.
 
+``--holdout H`` keeps the last H successful episodes out of every training set; each
+row reports the MLP's MSE on their state-action pairs beside the train MSE, which
+separates "cannot fit" from "does not generalise" (open loop, no rollout needed).
+
+``--features relative`` fits on the task-relative part of the state instead of all
+of it: proprioception, the current task's object and reference (position relative
+to the hand, sin/cos yaw, on-table), the task family, offset, row sign and chain
+position; the other objects and the identity one-hots are dropped. It is computed
+from the state vector (``relative_features``), so the same cache serves both.
+
+``--families`` restricts the seen split to some task families (``env.families``),
+which narrows the task distribution the MLP must generalise over.
+
 The full VLA policy sees less than this MLP (no object identities, no 3-D object
 positions, no task encoding), so its success with N demonstrations is, at best,
 about this one's. Writes ``bc_state_<preset>.md`` / ``.csv``.
@@ -31,6 +45,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import math
 import time
 from pathlib import Path
 
@@ -96,13 +111,47 @@ def mlp(layers: list, x: jax.Array) -> jax.Array:
     return x @ w + b
 
 
-def demo_pairs(data: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(states, actions) of the valid steps of the first n successful episodes."""
-    eps = np.flatnonzero(data["success"] > 0)[:n]
+def demo_pairs(data: dict, n: int, holdout: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(states, actions) of the valid steps of the first n successful episodes, the last
+    ``holdout`` successful episodes excluded (see ``holdout_pairs``)."""
+    ok = np.flatnonzero(data["success"] > 0)
+    eps = ok[: max(len(ok) - holdout, 0)][:n]
     if len(eps) < n:
-        raise ValueError(f"only {len(eps)} successful expert episodes; --sizes asks for {n}")
+        raise ValueError(
+            f"only {len(eps)} successful expert episodes"
+            f"{f' besides the {holdout} held out' if holdout else ''}; --sizes asks for {n}"
+        )
     keep = data["V"][eps] > 0
     return data["S"][eps][keep], data["A"][eps][keep]
+
+
+def holdout_pairs(data: dict, holdout: int) -> tuple[np.ndarray, np.ndarray]:
+    """(states, actions) of the valid steps of the last ``holdout`` successful episodes."""
+    ok = np.flatnonzero(data["success"] > 0)
+    eps = ok[len(ok) - holdout :] if holdout else ok[:0]
+    keep = data["V"][eps] > 0
+    return data["S"][eps][keep], data["A"][eps][keep]
+
+
+def relative_features(s, k: int):
+    """The task-relative features of state vectors s [..., D] (layout of
+    ``TabletopEnv._state_vector`` for a catalogue of k objects, the ``--commanded``
+    columns kept at the end): proprio, the current task's object and reference (position
+    relative to the hand, sin/cos yaw, on-table), family, offset, row sign, chain slot."""
+    xp = jnp if isinstance(s, jax.Array) else np
+    base = tabletop.PROPRIO_DIM + 6 * k
+    objs = s[..., tabletop.PROPRIO_DIM : base].reshape(*s.shape[:-1], k, 6)
+    ee = s[..., :3]
+
+    def pick(one_hot):
+        i = xp.argmax(one_hot, -1)[..., None, None]
+        o = xp.take_along_axis(objs, xp.broadcast_to(i, (*i.shape[:-1], 6)), -2)[..., 0, :]
+        return [o[..., :3] - ee, o[..., 3:]]
+
+    a = pick(s[..., base + 5 : base + 5 + k])
+    b = pick(s[..., base + 5 + k : base + 5 + 2 * k])
+    rest = [s[..., base : base + 5], s[..., base + 5 + 2 * k :]]
+    return xp.concatenate([s[..., : tabletop.PROPRIO_DIM], *a, *b, *rest], -1)
 
 
 def mlp_action(params: dict, obs: jax.Array) -> jax.Array:
@@ -139,7 +188,7 @@ def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, floa
     return {"net": net, "mu": jnp.asarray(mu), "sd": jnp.asarray(sd)}, float(value), len(x)
 
 
-def make_dagger_rollout(env: tabletop.TabletopEnv, steps: int):
+def make_dagger_rollout(env: tabletop.TabletopEnv, steps: int, feats=lambda s: s):
     """jit(run(keys [E], params) -> (states [E, T, D], expert labels [E, T, 7], valid [E, T])):
     the MLP drives, the expert's state machine runs alongside on the same states and
     labels every step with the action it would take (DAgger, Ross et al. 2011)."""
@@ -151,7 +200,7 @@ def make_dagger_rollout(env: tabletop.TabletopEnv, steps: int):
         def body(c, _):
             state, es, alive = c
             label, es = ex.act(state, es)
-            nxt = env.step(state, mlp_action(params, state.obs))
+            nxt = env.step(state, mlp_action(params, feats(state.obs)))
             return (nxt, es, alive * (1.0 - nxt.done)), (state.obs, label, alive)
 
         _, out = jax.lax.scan(body, (state, expert_lib.init(), jnp.ones(())), None, steps)
@@ -175,12 +224,19 @@ def main() -> None:
         default=0,
         help="DAgger iterations after the last size (--batch episodes each)",
     )
+    ap.add_argument(
+        "--holdout", type=int, default=8, help="successful episodes held out for a test MSE"
+    )
+    ap.add_argument("--features", choices=("raw", "relative"), default="raw")
+    ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
     ap.add_argument("--cache", default="", help="npz of generated episodes (read if present)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
 
-    cfg = dataclasses.replace(config_lib.get_preset(args.preset).env, obs_mode="state")
+    cfg = dataclasses.replace(
+        config_lib.get_preset(args.preset).env, obs_mode="state", families=args.families
+    )
     env = (CommandedStateEnv if args.commanded else tabletop.TabletopEnv)(cfg, "seen", seed=0)
     steps = env.cfg.episode_steps
     cache = Path(args.cache) if args.cache else None
@@ -193,52 +249,68 @@ def main() -> None:
         if cache:
             np.savez(cache, **data)
     expert = ci95(data["success"])
-    n_ok = int(data["success"].sum())
+    n_ok = int(data["success"].sum()) - args.holdout
     sizes = [n for n in sizes if n <= n_ok] or [n_ok]
+
+    k = len(env.catalogue)
+    feats = (lambda s: relative_features(s, k)) if args.features == "relative" else (lambda s: s)
 
     def act(state, carry, key):
         del key
-        return mlp_action(carry, state.obs), carry
+        return mlp_action(carry, feats(state.obs)), carry
 
     run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=False))
     keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), args.eval_episodes)
     rows = []
+
+    xh, yh = holdout_pairs(data, args.holdout)
+    xh = feats(xh)
 
     def evaluate(params, mse, pairs, label):
         t0 = time.time()
         final, _ = run(keys, params)
         m = {k: np.asarray(v) for k, v in final.metrics.items()}
         s, e = ci95(m["success"]), ci95(m["spatial_error_cm"])
+        held = (
+            float(np.mean((np.asarray(mlp_action(params, xh)) - yh) ** 2)) if len(xh) else math.nan
+        )
         rows.append({"demos": label, "pairs": pairs, "train_mse": round(mse, 4),
+                     "heldout_mse": round(held, 4),
                      "success": round(100 * s[0], 1), "success_ci": round(100 * s[1], 1),
                      "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
                      "seconds": round(time.time() - t0)})  # fmt: skip
         print(rows[-1], flush=True)
 
     for n in sizes:
-        x, y = demo_pairs(data, n)
-        evaluate(*fit(x, y, args.steps, seed=0), str(n))
+        x, y = demo_pairs(data, n, args.holdout)
+        evaluate(*fit(feats(x), y, args.steps, seed=0), str(n))
     if args.dagger:
-        dagger = make_dagger_rollout(env, steps)
-        x, y = demo_pairs(data, sizes[-1])
-        params, _, _ = fit(x, y, args.steps, seed=0)
+        dagger = make_dagger_rollout(env, steps, feats)
+        x, y = demo_pairs(data, sizes[-1], args.holdout)
+        params, _, _ = fit(feats(x), y, args.steps, seed=0)
         for it in range(1, args.dagger + 1):
             k = jax.random.fold_in(jax.random.PRNGKey(GEN_SEED + 7919), it)
             s_, l_, v_ = (np.asarray(a) for a in dagger(jax.random.split(k, args.batch), params))
             x, y = np.concatenate([x, s_[v_ > 0]]), np.concatenate([y, l_[v_ > 0]])
-            params, mse, pairs = fit(x, y, args.steps, seed=0)
+            params, mse, pairs = fit(feats(x), y, args.steps, seed=0)
             evaluate(params, mse, pairs, f"{sizes[-1]} + DAgger {it} x {args.batch}")
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"bc_state_{'commanded_' if args.commanded else ''}{args.preset}"
+    variant = ("commanded_" if args.commanded else "") + (
+        "relative_" if args.features == "relative" else ""
+    )
+    variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
+    stem = out / f"bc_state_{variant}{args.preset}"
     with open(stem.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
     lines = [
         provenance.header(
-            f"Behaviour cloning from perfect state{' + commanded pose' if args.commanded else ''}, preset {args.preset}",
+            f"Behaviour cloning from perfect state{' + commanded pose' if args.commanded else ''}"
+            f"{', task-relative features' if args.features == 'relative' else ''}"
+            f"{f', families {args.families}' if args.families else ''}, preset {args.preset}",
             args.preset,
         ),
         f"- expert: {args.episodes} seen-split episodes in state mode, success "
@@ -247,11 +319,14 @@ def main() -> None:
         f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "
         "every row, mean actions; cells are mean ± 95 % (1.96 standard errors over episodes)",
         "",
-        "| demonstrations | state-action pairs | train MSE | seen success % | spatial error cm |",
-        "|---|---|---|---|---|",
+        f"- held-out MSE: on the {args.holdout} successful episodes after all training sets "
+        f"({len(xh)} pairs); the action variance is {float(np.var(yh)) if len(yh) else math.nan:.3f}",
+        "",
+        "| demonstrations | state-action pairs | train MSE | held-out MSE | seen success % | spatial error cm |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
-        lines.append(f"| {r['demos']} | {r['pairs']} | {r['train_mse']} | {r['success']} ± "
+        lines.append(f"| {r['demos']} | {r['pairs']} | {r['train_mse']} | {r['heldout_mse']} | {r['success']} ± "
                      f"{r['success_ci']} | {r['spatial_error_cm']} ± {r['spatial_error_ci']} |")  # fmt: skip
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print(f"wrote {stem}.md / .csv")

@@ -4,6 +4,7 @@
 #   1: the scripted expert at scale (seen 512 episodes, long-horizon 256 chains)
 #   2: bench env (physics, physics + render) at batch 64 / 512 / 2048; bench train_step tiny
 #   3: bench train_step on the paper preset (the one-GPU baseline of issue 8)
+#   4: the tiny ablation sweep (Table 2) from a carried run directory: also carry runs/tiny-noprev
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -27,4 +28,7 @@ if [ "$part" = 2 ]; then
 fi
 if [ "$part" = 3 ]; then
   run 550 python3 -m svm_jax.bench train_step --preset paper --no-best-of-k
+fi
+if [ "$part" = 4 ]; then
+  run 580 python3 experiments/ablations.py --preset tiny --seeds 3 --run runs/tiny-noprev --out "${OUT:-experiments/results}"
 fi

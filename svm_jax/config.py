@@ -40,6 +40,9 @@ class EnvConfig:
     """Fewest objects placed on the table (task objects + distractors)."""
     distractors: str = "none"
     """Extra objects on the table: none | medium | high."""
+    families: str = ""
+    """Task families of the atomic splits (seen, unseen), comma-separated; empty = all
+    five (place_offset, stack, inside, push, order_by_size). Long-horizon chains ignore it."""
     depth_noise: float = 0.0
     """Std of multiplicative Gaussian depth noise (0.1 = 10 % of depth)."""
     box_noise: float = 0.0
@@ -506,6 +509,11 @@ def check(cfg: Config) -> None:
         value = getattr(getattr(cfg, section), name)
         if value not in choices:
             raise ConfigError(f"{path}: {value!r} is not one of {list(choices)}")
+    from svm_jax.env.tasks import FAMILY_ID
+
+    for fam in filter(None, cfg.env.families.split(",")):
+        if fam not in FAMILY_ID:
+            raise ConfigError(f"env.families: {fam!r} is not one of {list(FAMILY_ID)}")
     m = cfg.model
     if cfg.env.image_size % m.vit_patch:
         raise ConfigError(

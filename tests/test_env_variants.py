@@ -47,3 +47,13 @@ def test_fields_that_change_the_program_are_refused(state_env):
         state_env.condition(depth_noise=-0.1)
     with pytest.raises(ValueError, match="distractors"):
         state_env.condition(distractors="lots")
+
+
+def test_a_families_condition_samples_only_those_families(state_env):
+    from svm_jax.env.tasks import FAMILY_ID
+
+    bank, _ = state_env.condition(families="stack,push")
+    first = np.asarray(bank.family)[:, 0]
+    assert set(first.tolist()) == {FAMILY_ID["stack"], FAMILY_ID["push"]}
+    with pytest.raises(ValueError, match=r"task families \['fly'\] unknown"):
+        state_env.condition(families="fly")

@@ -138,3 +138,33 @@ def test_bc_state_fits_and_refuses_too_few_successful_episodes():
     assert pairs == 4 * t and mse < 0.1 * float(np.var(y))
     with pytest.raises(ValueError, match="only 4 successful expert episodes; --sizes asks for 5"):
         bc.demo_pairs(data, 5)
+    # held out: the last successful episodes, never in a training set
+    x, _ = bc.demo_pairs(data, 3, holdout=1)
+    xh, yh = bc.holdout_pairs(data, 1)
+    np.testing.assert_array_equal(xh, data["S"][5])
+    np.testing.assert_array_equal(yh, data["A"][5])
+    np.testing.assert_array_equal(x[2 * t :], data["S"][3])
+    with pytest.raises(ValueError, match="only 3 successful expert episodes besides the 1 held"):
+        bc.demo_pairs(data, 4, holdout=1)
+
+
+def test_bc_state_relative_features_pick_the_task_objects():
+    import jax.numpy as jnp
+
+    bc = _script("bc_state")
+    k, p = 3, 10  # objects, proprio columns (tabletop.PROPRIO_DIM)
+    proprio = np.arange(p, dtype=np.float32)  # the hand at (0, 1, 2)
+    objs = np.arange(k * 6, dtype=np.float32).reshape(k, 6) + 100.0
+    fam, a, b = np.eye(5)[3], np.eye(k)[2], np.eye(k)[0]
+    rest = np.array([7.0, 8.0, 9.0])
+    s = np.concatenate([proprio, objs.ravel(), fam, a, b, rest]).astype(np.float32)
+    want = np.concatenate(
+        [proprio, objs[2, :3] - proprio[:3], objs[2, 3:], objs[0, :3] - proprio[:3], objs[0, 3:],
+         fam, rest]
+    )  # fmt: skip
+    np.testing.assert_array_equal(bc.relative_features(s, k), want)
+    batch = np.stack([s, s])[None]  # [1, 2, D]: leading axes kept, numpy and jax agree
+    np.testing.assert_array_equal(bc.relative_features(batch, k), np.broadcast_to(want, (1, 2, 30)))
+    np.testing.assert_allclose(
+        bc.relative_features(jnp.asarray(batch), k), bc.relative_features(batch, k)
+    )

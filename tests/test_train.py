@@ -28,10 +28,11 @@ def test_overrides_are_typed_and_bad_ones_name_the_field():
     cfg = config_lib.apply_overrides(
         config_lib.get_preset("tiny"),
         ["model.decoder=transformer", "model.resnet_blocks=1,1,1,1", "env.depth_noise=0.2",
-         "train.bc_steps=7", "env.render_meshes=true"],
+         "train.bc_steps=7", "env.render_meshes=true", "env.families=stack,push"],
     )  # fmt: skip
     assert cfg.model.decoder == "transformer" and cfg.model.resnet_blocks == (1, 1, 1, 1)
     assert cfg.env.depth_noise == 0.2 and cfg.train.bc_steps == 7 and cfg.env.render_meshes
+    assert cfg.env.families == "stack,push"
     assert config_lib.from_dict(json.loads(json.dumps(config_lib.to_dict(cfg)))) == cfg
     bad = {
         "model.decoderr=mamba": "model.decoderr",
@@ -40,6 +41,7 @@ def test_overrides_are_typed_and_bad_ones_name_the_field():
         "env.render_meshes=maybe": "env.render_meshes",
         "model.vit_patch=5": "model.vit_patch",
         "cotrl.beam_samples=1": "cotrl.beam_samples",
+        "env.families=stack,fly": "env.families",
         "model": "model",
     }
     for item, field in bad.items():

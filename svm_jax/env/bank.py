@@ -227,7 +227,9 @@ def sample_bank(
     if split == "unseen" and cfg.paraphrase == "canonical":
         style = "heldout"  # unseen = unseen objects and paraphrased instructions
     colours = SEEN_COLORS if split != "unseen" else SEEN_COLORS + UNSEEN_COLORS
-    fams = families or tuple(FAMILY_ID)
+    fams = families or tuple(filter(None, cfg.families.split(","))) or tuple(FAMILY_ID)
+    if unknown := [f for f in fams if f not in FAMILY_ID]:
+        raise ValueError(f"task families {unknown} unknown; known: {list(FAMILY_ID)}")
     rows: list[dict] = []
     while len(rows) < n:
         n_on = int(rng.integers(lo, min(hi, k_all) + 1))

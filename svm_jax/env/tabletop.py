@@ -66,7 +66,7 @@ class Variant(NamedTuple):
         return jnp.stack([self.depth_noise, self.box_noise, self.box_dropout]).astype(jnp.float32)
 
 
-BANK_FIELDS = ("distractors", "paraphrase", "min_on_table", "chain_min", "chain_max")
+BANK_FIELDS = ("distractors", "paraphrase", "min_on_table", "chain_min", "chain_max", "families")
 """EnvConfig fields a ``Variant`` can change by sampling another bank."""
 NOISE_FIELDS = ("depth_noise", "box_noise", "box_dropout")
 """EnvConfig fields a ``Variant`` carries as arrays."""
