@@ -318,9 +318,9 @@ def main() -> None:
         f"MSE ({args.steps} Adam steps, batch 512) on the first N successful episodes",
         f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "
         "every row, mean actions; cells are mean ± 95 % (1.96 standard errors over episodes)",
-        "",
         f"- held-out MSE: on the {args.holdout} successful episodes after all training sets "
-        f"({len(xh)} pairs); the action variance is {float(np.var(yh)) if len(yh) else math.nan:.3f}",
+        f"({len(xh)} pairs); their action variance (7 dims pooled) is "
+        f"{float(np.var(yh)) if len(yh) else math.nan:.3f}",
         "",
         "| demonstrations | state-action pairs | train MSE | held-out MSE | seen success % | spatial error cm |",
         "|---|---|---|---|---|---|",
