@@ -250,6 +250,9 @@ def main() -> None:
             np.savez(cache, **data)
     expert = ci95(data["success"])
     n_ok = int(data["success"].sum()) - args.holdout
+    if dropped := [n for n in sizes if n > n_ok]:
+        print(f"sizes {dropped} skipped: {n_ok} successful episodes besides the "
+              f"{args.holdout} held out", flush=True)  # fmt: skip
     sizes = [n for n in sizes if n <= n_ok] or [n_ok]
 
     k = len(env.catalogue)
