@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import math
 import time
 from pathlib import Path
@@ -255,8 +256,9 @@ def main() -> None:
               f"{args.holdout} held out", flush=True)  # fmt: skip
     sizes = [n for n in sizes if n <= n_ok] or [n_ok]
 
-    k = len(env.catalogue)
-    feats = (lambda s: relative_features(s, k)) if args.features == "relative" else (lambda s: s)
+    feats = lambda s: s  # noqa: E731
+    if args.features == "relative":  # k bound now: main's `k` is reused for PRNG keys below
+        feats = functools.partial(relative_features, k=len(env.catalogue))
 
     def act(state, carry, key):
         del key
