@@ -256,9 +256,8 @@ def main() -> None:
               f"{args.holdout} held out", flush=True)  # fmt: skip
     sizes = [n for n in sizes if n <= n_ok] or [n_ok]
 
-    feats = lambda s: s  # noqa: E731
-    if args.features == "relative":  # k bound now: main's `k` is reused for PRNG keys below
-        feats = functools.partial(relative_features, k=len(env.catalogue))
+    relative = functools.partial(relative_features, k=len(env.catalogue))
+    feats = relative if args.features == "relative" else (lambda s: s)
 
     def act(state, carry, key):
         del key
@@ -294,8 +293,9 @@ def main() -> None:
         x, y = demo_pairs(data, sizes[-1], args.holdout)
         params, _, _ = fit(feats(x), y, args.steps, seed=0)
         for it in range(1, args.dagger + 1):
-            k = jax.random.fold_in(jax.random.PRNGKey(GEN_SEED + 7919), it)
-            s_, l_, v_ = (np.asarray(a) for a in dagger(jax.random.split(k, args.batch), params))
+            round_key = jax.random.fold_in(jax.random.PRNGKey(GEN_SEED + 7919), it)
+            labelled = dagger(jax.random.split(round_key, args.batch), params)
+            s_, l_, v_ = (np.asarray(a) for a in labelled)
             x, y = np.concatenate([x, s_[v_ > 0]]), np.concatenate([y, l_[v_ > 0]])
             params, mse, pairs = fit(feats(x), y, args.steps, seed=0)
             evaluate(params, mse, pairs, f"{sizes[-1]} + DAgger {it} x {args.batch}")

@@ -509,11 +509,12 @@ def check(cfg: Config) -> None:
         value = getattr(getattr(cfg, section), name)
         if value not in choices:
             raise ConfigError(f"{path}: {value!r} is not one of {list(choices)}")
-    from svm_jax.env.tasks import FAMILY_ID
+    from svm_jax.env.tasks import parse_families
 
-    for fam in filter(None, cfg.env.families.split(",")):
-        if fam not in FAMILY_ID:
-            raise ConfigError(f"env.families: {fam!r} is not one of {list(FAMILY_ID)}")
+    try:
+        parse_families(cfg.env.families)
+    except ValueError as e:
+        raise ConfigError(f"env.families: {e}") from None
     m = cfg.model
     if cfg.env.image_size % m.vit_patch:
         raise ConfigError(

@@ -29,7 +29,7 @@ from svm_jax.env.spec import (
     TaskSpec,
     validate,
 )
-from svm_jax.env.tasks import FAMILY_ID, MAX_CHAIN, ROW_GAP
+from svm_jax.env.tasks import FAMILY_ID, MAX_CHAIN, ROW_GAP, parse_families
 
 MAX_PRIMS = 2 * MAX_CHAIN
 PICKPLACE, PUSH = 1, 2
@@ -227,9 +227,7 @@ def sample_bank(
     if split == "unseen" and cfg.paraphrase == "canonical":
         style = "heldout"  # unseen = unseen objects and paraphrased instructions
     colours = SEEN_COLORS if split != "unseen" else SEEN_COLORS + UNSEEN_COLORS
-    fams = families or tuple(filter(None, cfg.families.split(","))) or tuple(FAMILY_ID)
-    if unknown := [f for f in fams if f not in FAMILY_ID]:
-        raise ValueError(f"task families {unknown} unknown; known: {list(FAMILY_ID)}")
+    fams = parse_families(",".join(families) if families else cfg.families)
     rows: list[dict] = []
     while len(rows) < n:
         n_on = int(rng.integers(lo, min(hi, k_all) + 1))

@@ -37,6 +37,14 @@ REST_SPEED = 0.05
 FAMILY_ID = {"place_offset": 0, "stack": 1, "inside": 2, "push": 3, "order_by_size": 4}
 
 
+def parse_families(text: str) -> tuple[str, ...]:
+    """``EnvConfig.families`` ("stack,push"; empty = all) as a tuple of known family names."""
+    fams = tuple(f.strip() for f in text.split(",") if f.strip()) or tuple(FAMILY_ID)
+    if unknown := [f for f in fams if f not in FAMILY_ID]:
+        raise ValueError(f"task families {unknown} unknown; known: {list(FAMILY_ID)}")
+    return fams
+
+
 class TaskArrays(NamedTuple):
     """One episode's tasks. family [C] int (-1 = none); a, b [C] object slots;
     row [C, 3] order_by_size slots sorted by row position (-1 = none), row[0] is the
