@@ -100,3 +100,43 @@ def test_chains_put_at_most_one_object_on_a_base_or_in_a_bowl(chains):
             if kind == bank_lib.PICKPLACE and np.allclose(off[:2], 0):
                 assert int(ref) not in holds.values(), chains.instructions[i]
                 holds[int(obj)] = int(ref)
+
+
+def _ray_exit(lo, hi, d):
+    """Where the ray from the origin along d [2] leaves the box [lo, hi]: bisection on
+    membership, independent of the expert's slab formula."""
+    inside = lambda s: np.all((s * d >= lo - 1e-12) & (s * d <= hi + 1e-12))
+    a, b = 0.0, 1.0
+    for _ in range(60):
+        m = 0.5 * (a + b)
+        a, b = (m, b) if inside(m) else (a, m)
+    return a
+
+
+def test_push_depth_is_the_footprint_on_the_push_line(state_env):
+    """The stroke aims at the object's surface where the push line leaves it: for a
+    long or square object at a slant that is nearer than its farthest corner (the
+    spoon at 134 deg to the push: 1.9 cm, not the corner's 6.5), and a round object's
+    is its radius."""
+    import jax.numpy as jnp
+
+    from svm_jax.env import expert as expert_lib
+
+    ex = expert_lib.Expert(state_env)
+    rng = np.random.default_rng(0)
+    for k, o in enumerate(state_env.catalogue):
+        c = np.asarray(state_env.corners[k])[:, :2]
+        for _ in range(6):
+            yaw, ang = rng.uniform(-np.pi, np.pi, 2)
+            rot = np.eye(3)
+            rot[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+            u = np.array([np.cos(ang), np.sin(ang)])
+            got = float(ex._depth(k, jnp.asarray(rot), jnp.asarray(u)))
+            rear = float(ex._rear(k, jnp.asarray(rot), jnp.asarray(u)))
+            if int(ex.sym[k]) == expert_lib.ROUND:
+                assert got == pytest.approx(float(state_env.geom.half_w[k]))
+                continue
+            d_body = -(rot[:2, :2].T @ u)
+            want = _ray_exit(c.min(0), c.max(0), d_body)
+            assert got == pytest.approx(want, abs=1e-5), (o.shape, yaw, ang)
+            assert got <= rear + 1e-6, o.shape

@@ -2,7 +2,8 @@
 
 Each primitive of the plan is a pick-and-place (approach, descend, grasp, lift,
 carry, lower, release, retreat) or a push (approach behind the object, descend,
-push toward the reference, retreat). The expert steers the controller's target
+line up behind it at the table, push toward the reference, retreat; an object that
+drifts off the line is lined up again at the table). The expert steers the controller's target
 pose, in the same 7-D action space as the policy, and reads only the simulator
 state (object poses, the hand) that a perception stack would estimate.
 
@@ -100,6 +101,22 @@ class Expert:
         box = jnp.max(-(c[:, :2] @ u))
         return jnp.where(self.sym[obj] == ROUND, self.env.geom.half_w[obj], box)
 
+    def _depth(self, obj, rot, u) -> jax.Array:
+        """How deep behind its centre the object is ON the push line (against u [2]).
+
+        The exit distance of the ray from the centre along -u through the object's
+        footprint box (``_rear`` is the farthest corner, off the line for a long
+        object at a slant: a spoon at 45 deg to the push is 6.5 cm deep there but
+        1.4-1.9 cm on the line, and a stroke aimed by it stopped short of the handle).
+        """
+        c = self.env.corners[obj]  # [8, 3] body frame
+        lo, hi = jnp.min(c[:, :2], 0), jnp.max(c[:, :2], 0)
+        dl = -(rot[:2, :2].T @ u)  # -u in the body frame (upright object)
+        safe = jnp.where(jnp.abs(dl) < 1e-6, 1e-6, dl)
+        t = jnp.where(dl > 0, hi / safe, lo / safe)
+        box = jnp.min(jnp.where(jnp.abs(dl) < 1e-6, jnp.inf, t))
+        return jnp.where(self.sym[obj] == ROUND, self.env.geom.half_w[obj], box)
+
     def _grasp_delta(self, obj, pos, yaw, on_table, current_delta) -> jax.Array:
         """Hand yaw offset from home that closes the fingers across the object.
 
@@ -158,8 +175,12 @@ class Expert:
         u = pr[:2] - po[:2]
         u = u / (jnp.linalg.norm(u) + 1e-9)
         rear = self._rear(obj, rot_o, u)  # a spoon across the push line is 1 cm deep, not 7.5
+        depth = self._depth(obj, rot_o, u)  # the stroke's aim: the object's surface on the line
         push_tgt = pr[:2] - u * (hw[obj] + hw[ref] + 0.01)
-        push_z = MIN_GRIP_Z + 0.0 * hh[obj]  # low: a can pushed at mid-height tips (friction 1)
+        # low: a can pushed at mid-height tips (friction 1). A thin object (the spoon's
+        # 1.2 cm head, a plate) is pushed with the pads' bottom 2 mm above the table: at
+        # MIN_GRIP_Z their lower edge met its top edge and pinned it to the table
+        push_z = jnp.where(hh[obj] < 0.015, PAD_HALF + 0.002, MIN_GRIP_Z)
         behind = po[:2] - u * (rear + 0.05)
         comp = g[:2] + (tgt - po[:2])  # hand xy that puts the held object over the target
         place_gz = g[2] + (off[2] - po[2]) + 0.004
@@ -184,22 +205,40 @@ class Expert:
             (ep.target_pos, 1.0, ep.target_rot, t >= 6),
             (xyz(hold, carry_z), 1.0, ep.target_rot, (g[2] > carry_z - 0.03) | (t > 25)),
         ]
-        ahead = po[:2] + u * 0.025 - u * (rear + 0.012)
-        # pushing goes astray when the hand leaves the line behind the object: stop,
-        # lift and approach again (a new stroke) rather than drag the object sideways
+        ahead = po[:2] + u * 0.025 - u * (depth + 0.012)
+        # pushing goes astray when the hand leaves the line behind the object: stop rather
+        # than drag the object sideways. Drifted sideways with the hand still behind it:
+        # back off and line up again at the table (the realign phase), then a new stroke;
+        # past it: lift and approach again from above
         rel = g[:2] - po[:2]
-        astray = (jnp.abs(rel[0] * u[1] - rel[1] * u[0]) > 0.015) | (rel @ u > -rear * 0.5)
+        # (sideways: half the object's footprint radius, at least 1.5 cm: a large cube
+        # drifting 1.5 cm off the line is still pushed on its face)
+        side_tol = jnp.maximum(0.015, 0.5 * hw[obj])
+        drifted = jnp.abs(rel[0] * u[1] - rel[1] * u[0]) > side_tol
+        passed = rel @ u > -depth * 0.5
         reached = near(po[:2], push_tgt, 0.015)
+        lined_up = po[:2] - u * (rear + 0.025)  # the pads 1 cm or more clear of it
         rot_push = rot_home  # turning the 20 cm wide hand low near objects sweeps them
         high = push_z + CLEAR_Z
         pu = [
             (xyz(behind, high), -1.0, rot_push, near(g, xyz(behind, high), 0.015) | (t > 60)),
             (xyz(behind, push_z), -1.0, rot_push, near(g, xyz(behind, push_z), 0.01) | (t > 30)),
-            (xyz(ahead, push_z), -1.0, rot_push, reached | ((t > 3) & astray) | (t > 90)),
+            (
+                xyz(lined_up, push_z),
+                -1.0,
+                rot_push,
+                near(g, xyz(lined_up, push_z), 0.008) | (t > 20),
+            ),
+            (
+                xyz(ahead, push_z),
+                -1.0,
+                rot_push,
+                reached | ((t > 3) & (drifted | passed)) | (t > 90),
+            ),
             (xyz(hold, high), -1.0, rot_push, (g[2] > high - 0.03) | (t > 25)),
         ]
+        n_phases = jnp.where(kind == bank_lib.PUSH, len(pu), len(pp))
         pu = pu + [pu[-1]] * (len(pp) - len(pu))
-        n_phases = jnp.where(kind == bank_lib.PUSH, 4, len(pp))
         ph = jnp.minimum(es.phase, len(pp) - 1)
         sel = lambda i: jax.tree.map(
             lambda a, b: jnp.where(kind == bank_lib.PUSH, b, a), pp[i], pu[i]
@@ -209,7 +248,10 @@ class Expert:
         idle = kind == 0
         wp = jnp.where(idle, xyz(hold, 0.2), wp)
         grip = jnp.where(idle, 1.0, grip)
-        speed = jnp.where((kind == bank_lib.PUSH) & (ph == 2), 0.3, 1.0)
+        # the stroke: 0.5 of full speed while the object is far from its target, 0.3 over
+        # the last 8 cm (long pushes ran out of the episode's steps at 0.3)
+        stroke = jnp.where(near(po[:2], push_tgt, 0.08), 0.3, 0.5)
+        speed = jnp.where((kind == bank_lib.PUSH) & (ph >= 2) & (ph <= 3), stroke, 1.0)
         held = (kind == bank_lib.PICKPLACE) & (ph >= 3) & (ph <= 5)
         speed = jnp.where(held & (self.sym[obj] == LONG), 0.5, speed)
         dpos = jnp.clip((wp - ep.target_pos) / tabletop.MAX_DPOS, -speed, speed)
@@ -236,9 +278,11 @@ class Expert:
         redo = nxt & last & last_of_task & ~task_done
         advance = (nxt & last & ~redo) | skip
         restart = redo | dropped
+        realign = (kind == bank_lib.PUSH) & (ph == 3) & nxt & drifted & ~passed & ~reached
+        phase = jnp.where(nxt, jnp.where(realign, 2, es.phase + 1), es.phase)
         es = ExpertState(
             prim=jnp.where(advance, p + 1, jnp.where(redo, first, es.prim)),
-            phase=jnp.where(advance | restart, 0, jnp.where(nxt, es.phase + 1, es.phase)),
+            phase=jnp.where(advance | restart, 0, phase),
             timer=jnp.where(advance | restart | nxt, 0, es.timer + 1),
         )
         return action.astype(jnp.float32), es
