@@ -2,10 +2,11 @@
 
 Each primitive of the plan is a pick-and-place (approach, descend, grasp, lift,
 carry, lower, release, retreat) or a push (approach behind the object, descend,
-line up behind it at the table, push toward the reference, retreat; an object that
-drifts off the line is lined up again at the table). The expert steers the controller's target
-pose, in the same 7-D action space as the policy, and reads only the simulator
-state (object poses, the hand) that a perception stack would estimate.
+line up behind it at the table, push toward the reference, retreat; an object
+that drifts off the line is lined up again at the table). The expert steers the
+controller's target pose, in the same 7-D action space as the policy, and reads
+only the simulator state (object poses, the hand) that a perception stack would
+estimate.
 
 It checks its work with the env's own task predicate (``Episode.current``): a
 primitive whose task already holds is skipped, the last primitive of a task that
