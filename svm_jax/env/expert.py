@@ -36,6 +36,8 @@ CLEAR_Z = 0.12
 FINGER_REACH = 0.045
 """Distance from the grip centre to an open finger pad's centre."""
 ROUND, SQUARE, LONG = 0, 1, 2
+LINE_UP, STROKE = 2, 3
+"""The push phases that move the hand at table height behind the object."""
 _SYM = {"cube": SQUARE, "brick": LONG, "spoon": LONG, "plate": SQUARE, "bowl": SQUARE}
 
 
@@ -113,9 +115,8 @@ class Expert:
         c = self.env.corners[obj]  # [8, 3] body frame
         lo, hi = jnp.min(c[:, :2], 0), jnp.max(c[:, :2], 0)
         dl = -(rot[:2, :2].T @ u)  # -u in the body frame (upright object)
-        safe = jnp.where(jnp.abs(dl) < 1e-6, 1e-6, dl)
-        t = jnp.where(dl > 0, hi / safe, lo / safe)
-        box = jnp.min(jnp.where(jnp.abs(dl) < 1e-6, jnp.inf, t))
+        dl = jnp.where(jnp.abs(dl) < 1e-6, 1e-6, dl)  # parallel to a face: exits far away
+        box = jnp.min(jnp.where(dl > 0, hi, lo) / dl)
         return jnp.where(self.sym[obj] == ROUND, self.env.geom.half_w[obj], box)
 
     def _grasp_delta(self, obj, pos, yaw, on_table, current_delta) -> jax.Array:
@@ -209,7 +210,7 @@ class Expert:
         ahead = po[:2] + u * 0.025 - u * (depth + 0.012)
         # pushing goes astray when the hand leaves the line behind the object: stop rather
         # than drag the object sideways. Drifted sideways with the hand still behind it:
-        # back off and line up again at the table (the realign phase), then a new stroke;
+        # back off and line up again at the table (LINE_UP), then a new stroke;
         # past it: lift and approach again from above
         rel = g[:2] - po[:2]
         # (sideways: half the object's footprint radius, at least 1.5 cm: a large cube
@@ -224,13 +225,13 @@ class Expert:
         pu = [
             (xyz(behind, high), -1.0, rot_push, near(g, xyz(behind, high), 0.015) | (t > 60)),
             (xyz(behind, push_z), -1.0, rot_push, near(g, xyz(behind, push_z), 0.01) | (t > 30)),
-            (
+            (  # LINE_UP
                 xyz(lined_up, push_z),
                 -1.0,
                 rot_push,
                 near(g, xyz(lined_up, push_z), 0.008) | (t > 20),
             ),
-            (
+            (  # STROKE
                 xyz(ahead, push_z),
                 -1.0,
                 rot_push,
@@ -252,7 +253,7 @@ class Expert:
         # the stroke: 0.5 of full speed while the object is far from its target, 0.3 over
         # the last 8 cm (long pushes ran out of the episode's steps at 0.3)
         stroke = jnp.where(near(po[:2], push_tgt, 0.08), 0.3, 0.5)
-        speed = jnp.where((kind == bank_lib.PUSH) & (ph >= 2) & (ph <= 3), stroke, 1.0)
+        speed = jnp.where((kind == bank_lib.PUSH) & (ph >= LINE_UP) & (ph <= STROKE), stroke, 1.0)
         held = (kind == bank_lib.PICKPLACE) & (ph >= 3) & (ph <= 5)
         speed = jnp.where(held & (self.sym[obj] == LONG), 0.5, speed)
         dpos = jnp.clip((wp - ep.target_pos) / tabletop.MAX_DPOS, -speed, speed)
@@ -279,8 +280,10 @@ class Expert:
         redo = nxt & last & last_of_task & ~task_done
         advance = (nxt & last & ~redo) | skip
         restart = redo | dropped
-        realign = (kind == bank_lib.PUSH) & (ph == 3) & nxt & drifted & ~passed & ~reached
-        phase = jnp.where(nxt, jnp.where(realign, 2, es.phase + 1), es.phase)
+        line_up_again = (
+            (kind == bank_lib.PUSH) & (ph == STROKE) & nxt & drifted & ~passed & ~reached
+        )
+        phase = jnp.where(nxt, jnp.where(line_up_again, LINE_UP, es.phase + 1), es.phase)
         es = ExpertState(
             prim=jnp.where(advance, p + 1, jnp.where(redo, first, es.prim)),
             phase=jnp.where(advance | restart, 0, phase),
