@@ -30,20 +30,16 @@ def run(
     envs: int,
     episode_length: int,
     split: str = "seen",
-    families: tuple[str, ...] | None = None,
+    families: str = "",
     seed: int = 0,
     num_evals: int = 2,
     progress=None,
 ):
     """Train with brax PPO; returns (make_policy, params, metrics of the last eval)."""
-    cfg = dataclasses.replace(get_preset("tiny").env, obs_mode="state", task_bank_size=256)
-    if families:
-        from svm_jax.env import bank as bank_lib
-
-        bank = bank_lib.sample_bank(cfg, split, cfg.task_bank_size, seed, families=families)
-        env = tabletop.TabletopEnv(cfg, split, bank=bank)
-    else:
-        env = tabletop.TabletopEnv(cfg, split, seed=seed)
+    cfg = dataclasses.replace(
+        get_preset("tiny").env, obs_mode="state", task_bank_size=256, families=families
+    )
+    env = tabletop.TabletopEnv(cfg, split, seed=seed)
     last: dict = {}
 
     def _progress(step, metrics):
@@ -76,8 +72,8 @@ def main() -> None:
         keep = {k: float(v) for k, v in metrics.items() if k.startswith("eval/episode_")}
         print(json.dumps({"step": int(step), "wall_s": round(time.time() - t0, 1)} | keep))
 
-    fams = tuple(f for f in args.families.split(",") if f) or None
-    run(args.timesteps, args.envs, args.episode_length, args.split, fams, args.seed, progress=show)
+    run(args.timesteps, args.envs, args.episode_length, args.split, args.families, args.seed,
+        progress=show)  # fmt: skip
 
 
 if __name__ == "__main__":

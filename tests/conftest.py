@@ -68,13 +68,11 @@ def expert_demos():
 
     from svm_jax.config import get_preset
     from svm_jax.data import demos
-    from svm_jax.env import bank as bank_lib
     from svm_jax.env import tabletop
 
-    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16)
-    families = ("place_offset", "stack", "inside")
-    bank = bank_lib.sample_bank(cfg, "seen", 16, seed=3, families=families)
-    env = tabletop.TabletopEnv(cfg, "seen", bank=bank)
+    families = "place_offset,stack,inside"
+    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16, families=families)
+    env = tabletop.TabletopEnv(cfg, "seen", seed=3)
     return env, demos.generate(env, 4, 4, seed=0, steps=cfg.episode_steps, progress=False)
 
 

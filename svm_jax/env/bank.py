@@ -209,9 +209,9 @@ def sample_bank(
     n: int,
     seed: int,
     tokenize: Callable[[list[str], int], tuple[np.ndarray, np.ndarray]] | None = None,
-    families: tuple[str, ...] | None = None,
 ) -> Bank:
-    """Sample ``n`` feasible episodes of ``split`` (seen | unseen | long_horizon)."""
+    """Sample ``n`` feasible episodes of ``split`` (seen | unseen | long_horizon); the
+    atomic splits draw from ``cfg.families``."""
     cat = scene.catalogue(split)
     k_all = len(cat)
     rng = np.random.default_rng(seed)
@@ -227,7 +227,7 @@ def sample_bank(
     if split == "unseen" and cfg.paraphrase == "canonical":
         style = "heldout"  # unseen = unseen objects and paraphrased instructions
     colours = SEEN_COLORS if split != "unseen" else SEEN_COLORS + UNSEEN_COLORS
-    fams = parse_families(",".join(families) if families else cfg.families)
+    fams = parse_families(cfg.families)
     rows: list[dict] = []
     while len(rows) < n:
         n_on = int(rng.integers(lo, min(hi, k_all) + 1))
