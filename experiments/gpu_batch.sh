@@ -5,6 +5,8 @@
 #   2: bench env (physics, physics + render) at batch 64 / 512 / 2048; bench train_step tiny
 #   3: bench train_step on the paper preset (the one-GPU baseline of issue 8)
 #   4: the tiny ablation sweep (Table 2) from a carried run directory: also carry runs/tiny-noprev
+#   5: CoT-RL's CLIPScore rise (issue 4) from a carried pretrained run: also carry runs/tiny-cot-gpu
+#      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run)
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -37,4 +39,10 @@ if [ "$part" = 3 ]; then
 fi
 if [ "$part" = 4 ]; then
   run 580 python3 experiments/ablations.py --preset tiny --seeds 3 --run runs/tiny-noprev --out "${OUT:-experiments/results}"
+fi
+if [ "$part" = 5 ]; then
+  # the benchmark setting of tests/test_cotrl_clipscore.py (RISE), 3 seeds, the mean over 8 keys
+  run 580 python3 experiments/cotrl_clipscore.py --run runs/tiny-cot-gpu --seeds 0,1,2 --steps 20 \
+    --eval-keys 8 --set cotrl.num_envs=8 cotrl.beam_width=8 cotrl.beam_samples=8 \
+    cotrl.advantage=group cotrl.lr=1e-4
 fi
