@@ -1,22 +1,24 @@
 """The paper's Table 2: ablations of SpatialVLA-Mamba on the unseen split.
 
     python experiments/ablations.py --preset tiny --seeds 3 [--run RUN_DIR]
-        [--bc-steps N] [--episodes E] [--no-transformer] [--no-references]
-        [--out experiments/results]
+        [--bc-steps N] [--cotrl-steps N] [--episodes E] [--no-transformer]
+        [--no-references] [--out experiments/results]
 
-From a run directory's demonstrations and frozen text stack (``python -m
-svm_jax.train --phases demos,text``; default ``runs/<preset>``), it pretrains
-(eq. 6) every variant for every seed and rolls all of them out on the unseen split:
+From a run directory's demonstrations, frozen text stack and summarizer (``python
+-m svm_jax.train --phases demos,text,summarizer``; default ``runs/<preset>``), it
+pretrains (eq. 6) every variant for every seed, fine-tunes it with CoT-RL (the
+compiled ``train_step``, ``train.cotrl_steps`` steps unless ``--cotrl-steps``) and
+rolls all of them out on the unseen split:
 
 * full model, w/o depth CNN, w/o geometric primitives, RGB-only: ablation gates
   (``Gates``), so all of them x all seeds are ONE ``jax.vmap`` in ONE compiled
-  program (``svm_jax.sweep``), and their evaluation is one more;
-* Mamba replaced by the transformer: the same code from another config, a second
-  compile (shapes change);
-* w/o CoT-RL: the full model's pretrained policy. The sweep runs no CoT-RL steps
-  (a vmapped MJX CoT-RL step per variant does not fit a 2-core CPU's time here),
-  so every variant is a pretrained policy and this row equals the full model by
-  construction; the table says so.
+  pretraining program (``svm_jax.sweep``), one CoT-RL program and one evaluation;
+* Mamba replaced by the transformer: the same code from another config, its own
+  compiles (shapes change);
+* w/o CoT-RL: the full model's pretrained policy, evaluated in the gated
+  variants' evaluation program. With ``--cotrl-steps 0`` (no summarizer needed)
+  every variant is a pretrained policy, this row equals the full model by
+  construction, and the table says so.
 
 Seed s gives every variant the same initialisation and batch draws, and every
 model sees the same evaluation episodes, so drops are paired over seeds. Writes
@@ -44,6 +46,7 @@ from svm_jax.xla_flags import set_mjx_cpu_flags
 set_mjx_cpu_flags()  # before jax is imported
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
@@ -53,7 +56,7 @@ from svm_jax.data import demos as demos_lib  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.evaluate import EVAL_SEED  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
-from svm_jax.runs import load_text  # noqa: E402
+from svm_jax.runs import load_summarizer, load_text  # noqa: E402
 
 GATED = {  # name -> gates; trained together in one vmap
     "Full model": Gates.make(),
@@ -128,6 +131,33 @@ def train_variants(cfg, gates: list[Gates], seeds: int, demos, steps: int) -> tu
     return graphdef, params, np.asarray(metrics["loss"]), time.time() - t0, cc
 
 
+class CoTRL:
+    """CoT-RL fine-tuning of stacked models (one program per policy graph): the run's
+    summarizer and phi, the seen split's instruction tables, ``steps`` steps each."""
+
+    def __init__(self, cfg, run_dir: Path, text, steps: int):
+        from svm_jax.cotrl import train_step
+
+        self.cfg, self.text, self.steps = cfg, text, steps
+        self.env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed)
+        self.sum_graphdef, sum_params = load_summarizer(run_dir, cfg)
+        t = instruction_table(text, self.env.bank.instructions, cfg.text.max_len)
+        self.frozen = train_step.Frozen(t.tokens, t.mask, t.goal, sum_params, text.phi_params)
+
+    def __call__(self, cfg, graphdef, params, gates: Gates, seeds: int) -> tuple:
+        """(params [M, ...], clip_score [M, steps], seconds, compiles). Model m of seed s
+        gets the CoT-RL keys ``fold_in(key(cfg.seed + 31 + s), i)`` (as the train
+        command's for s = 0), shared by every variant of that seed."""
+        run = sweep.make_cotrl(cfg, self.env, graphdef, self.sum_graphdef,
+                               self.text.phi_graphdef, self.steps)  # fmt: skip
+        m = len(jax.tree.leaves(gates)[0])
+        keys = jnp.stack([jax.random.key(cfg.seed + 31 + i % seeds) for i in range(m)])
+        t0 = time.time()
+        with sweep.CompileCounter() as cc:
+            params, metrics = jax.block_until_ready(run(params, gates, self.frozen, keys))
+        return params, np.asarray(metrics["clip_score"]), time.time() - t0, cc
+
+
 def evaluate_models(env, graphdef, params, gates: Gates, table, keys, variant, steps: int):
     """Per-episode success and spatial error [M, E] of M stacked models; seconds, compiles."""
     ev = sweep.make_evaluate(env, graphdef, steps)
@@ -153,7 +183,7 @@ def references(cfg, keys, bank, steps: int) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def transformer(cfg, seeds, demos, steps, env, table, keys, variant, res, timings) -> None:
+def transformer(cfg, seeds, demos, steps, env, table, keys, variant, res, timings, cotrl) -> None:
     """The transformer decoder x seeds: the same sweep code from another config."""
     cfg_tf = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, decoder="transformer"))
     full = [Gates.make()]
@@ -161,6 +191,11 @@ def transformer(cfg, seeds, demos, steps, env, table, keys, variant, res, timing
     timings["pretrain, transformer x seeds (second program)"] = took(sec, nc)
     print(f"pretrain transformer: {took(sec, nc)}", flush=True)
     _, g1 = sweep.grid_inputs(full, seeds, cfg.seed)
+    if cotrl is not None:
+        p_tf, clip, sec, nc = cotrl(cfg_tf, g_tf, p_tf, g1, seeds)
+        timings["CoT-RL, transformer x seeds"] = took(sec, nc)
+        print(f"cotrl transformer: {took(sec, nc)}; clip_score first/last step "
+              f"{clip[:, 0].round(3)} / {clip[:, -1].round(3)}", flush=True)  # fmt: skip
     m, sec, nc = evaluate_models(env, g_tf, p_tf, g1, table, keys, variant, cfg.env.episode_steps)
     timings["unseen eval, transformer x seeds"] = took(sec, nc)
     res[TRANSFORMER] = {"success": 100.0 * m["success"].mean(-1),
@@ -268,6 +303,8 @@ def main(argv: list[str] | None = None) -> None:
         "--run", default="", help="run directory with demos/ and text/ (default runs/<preset>)"
     )
     ap.add_argument("--bc-steps", type=int, default=0, help="pretraining steps (0: train.bc_steps)")
+    ap.add_argument("--cotrl-steps", type=int, default=-1,
+                    help="CoT-RL steps per model (-1: train.cotrl_steps; 0: none)")  # fmt: skip
     ap.add_argument(
         "--episodes", type=int, default=0, help="unseen episodes (0: train.eval_episodes)"
     )
@@ -280,17 +317,18 @@ def main(argv: list[str] | None = None) -> None:
     if not (run_dir / "config.json").exists():
         raise SystemExit(f"ablations: {run_dir}/config.json does not exist: run "
                          f"`python -m svm_jax.train --preset {args.preset} --run {run_dir} "
-                         f"--phases demos,text` first (or pass --run)")  # fmt: skip
+                         f"--phases demos,text,summarizer` first (or pass --run)")  # fmt: skip
     cfg = config_lib.from_dict(json.loads((run_dir / "config.json").read_text()))
     if cfg.name != args.preset:
         raise SystemExit(f"ablations: {run_dir} is a {cfg.name!r} run, not {args.preset!r}")
     steps = args.bc_steps or cfg.train.bc_steps
     episodes = args.episodes or cfg.train.eval_episodes
-    cotrl_steps = 0
+    cotrl_steps = cfg.train.cotrl_steps if args.cotrl_steps < 0 else args.cotrl_steps
     t_all, head = time.time(), commit()
     timings: dict[str, str] = {}
 
     text = load_text(run_dir, cfg)
+    cotrl = CoTRL(cfg, run_dir, text, cotrl_steps) if cotrl_steps > 0 else None
     data, meta = demos_lib.load(run_dir / "demos")
     demos = sweep.device_demos(
         data, instruction_table(text, meta["instructions"], cfg.text.max_len)
@@ -309,17 +347,28 @@ def main(argv: list[str] | None = None) -> None:
     timings["pretrain, 4 gated variants x seeds (one program)"] = took(sec, nc)
     print(f"pretrain gated: {took(sec, nc)}; final loss {loss[:, -1].round(4)}", flush=True)
     _, stacked = sweep.grid_inputs(gates, args.seeds, cfg.seed)
+    if cotrl is not None:  # the full model's pretrained policies join the evaluation as w/o CoT-RL
+        bc_full = jax.tree.map(lambda a: a[: args.seeds], params)  # variant-major: Full first
+        params, clip, sec, nc = cotrl(cfg, g, params, stacked, args.seeds)
+        timings["CoT-RL, 4 gated variants x seeds (one program)"] = took(sec, nc)
+        print(f"cotrl gated: {took(sec, nc)}; clip_score first/last step "
+              f"{clip[:, 0].round(3)} / {clip[:, -1].round(3)}", flush=True)  # fmt: skip
+        names, gates = names + [NO_COTRL], gates + [GATED["Full model"]]
+        params = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), params, bc_full)
+        _, stacked = sweep.grid_inputs(gates, args.seeds, cfg.seed)
+    label = f"{len(names)} gated models x seeds (one program)"
     m, sec, nc = evaluate_models(env, g, params, stacked, table, keys, variant, ep_steps)
-    timings["unseen eval, 4 gated variants x seeds (one program)"] = took(sec, nc)
+    timings[f"unseen eval, {label}"] = took(sec, nc)
     print(f"eval gated: {took(sec, nc)}", flush=True)
     for i, name in enumerate(names):
         res[name] = {"success": 100.0 * per_seed(m["success"], len(names), args.seeds)[i],
                      "spatial_error_cm": per_seed(m["spatial_error_cm"], len(names), args.seeds)[i]}  # fmt: skip
-    res[NO_COTRL] = res["Full model"]  # 0 CoT-RL steps: the same pretrained policy
+    if cotrl is None:
+        res[NO_COTRL] = res["Full model"]  # 0 CoT-RL steps: the same pretrained policy
 
-    # 2. the transformer swap-in: the same code, another config (a second compile)
+    # 2. the transformer swap-in: the same code, another config (its own compiles)
     if not args.no_transformer:
-        transformer(cfg, args.seeds, demos, steps, env, table, keys, variant, res, timings)
+        transformer(cfg, args.seeds, demos, steps, env, table, keys, variant, res, timings, cotrl)
 
     # 3. references on the same episodes
     if not args.no_references:
@@ -350,9 +399,15 @@ def main(argv: list[str] | None = None) -> None:
         f"{int((data['success'] > 0).sum())} successful)",
         f"- machine: {machine()}; commit: {head}; date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
         f"- training: {steps} BC steps (preset: {cfg.train.bc_steps}; eq. 6, batch {cfg.train.bc_batch}, window "
-        f"{cfg.train.bc_window}) per model; **CoT-RL steps: {cotrl_steps}** (a vmapped MJX "
-        "CoT-RL step per variant does not fit this machine's time budget), so every row is a "
-        "pretrained policy and *w/o CoT-RL* equals the full model by construction",
+        f"{cfg.train.bc_window}) per model, then **CoT-RL steps: {cotrl_steps}** per model "
+        + (
+            f"(the compiled train_step: {cfg.cotrl.num_envs} worlds x {cfg.cotrl.beam_width} "
+            f"candidates x {cfg.cotrl.beam_horizon} steps, {cfg.cotrl.advantage} advantages, lr "
+            f"{cfg.cotrl.lr:g}) except *w/o CoT-RL*, the full model's pretrained policy"
+            if cotrl_steps
+            else "(`--cotrl-steps 0`), so every row is a pretrained policy and "
+            "*w/o CoT-RL* equals the full model by construction"
+        ),  # fmt: skip
         f"- evaluation: unseen split, {episodes} episodes x {ep_steps} steps, the same episodes "
         "for every model (deterministic mean actions); cells are mean ± 95 % Student-t "
         "interval over seeds (per-seed value = mean over episodes); drops are paired per seed "

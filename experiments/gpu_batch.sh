@@ -5,6 +5,7 @@
 #   2: bench env (physics, physics + render) at batch 64 / 512 / 2048; bench train_step tiny
 #   3: bench train_step on the paper preset (the one-GPU baseline of issue 8)
 #   4: the tiny ablation sweep (Table 2) from a carried run directory: also carry runs/tiny-noprev
+#      (made by python -m svm_jax.train --run runs/tiny-noprev --phases demos,text,summarizer)
 #   5: CoT-RL's CLIPScore rise (issue 4) from a carried pretrained run: also carry runs/tiny-cot-gpu
 #      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run)
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,

@@ -8,9 +8,11 @@ over device-resident demonstrations), so
     sweep = jax.jit(jax.vmap(train, in_axes=(0, 0, None)))
 
 trains every shape-preserving ablation (``Gates``) for every seed in ONE
-compiled program; ``make_evaluate`` rolls all of them out on a split in one
-more. A shape-changing variant (the transformer decoder) is the same code
-built from another config: a second compile.
+compiled program; ``make_cotrl`` fine-tunes all of them with CoT-RL (the compiled
+``train_step`` with the gates as an input, vmapped) in one more, and
+``make_evaluate`` rolls all of them out on a split in one more. A shape-changing
+variant (the transformer decoder) is the same code built from another config:
+its own compiles.
 """
 
 from __future__ import annotations
@@ -109,6 +111,36 @@ def make_pretrain(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None)
 def make_sweep(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None):
     """jit(vmap(train)) over a flat model axis: keys [M], gates Gates of [M]; demos shared."""
     return jax.jit(jax.vmap(make_pretrain(cfg, graphdef, steps), in_axes=(0, 0, None)))
+
+
+def make_cotrl(
+    cfg: Config,
+    env: Any,
+    graphdef: nnx.GraphDef,
+    sum_graphdef: nnx.GraphDef,
+    phi_graphdef: nnx.GraphDef,
+    steps: int | None = None,
+):
+    """jit(vmap(finetune)): ``finetune(params, gates, frozen, key) -> (params, metrics [steps])``,
+    ``steps`` (default ``train.cotrl_steps``) CoT-RL ``train_step``s (fresh AdamW state,
+    step i keyed ``fold_in(key, i)``) of one model with its ablation gates, over a flat
+    model axis: params [M, ...], gates Gates of [M], keys [M]; the frozen text tables,
+    summarizer and phi (``train_step.Frozen``) shared. ``env`` is the training split's
+    env with image observations."""
+    from svm_jax.cotrl import ppo, train_step
+
+    steps = cfg.train.cotrl_steps if steps is None else steps
+    tx = ppo.make_optimizer(cfg.cotrl)
+    update, _ = train_step.make_gated_steps(cfg, env, graphdef, sum_graphdef, phi_graphdef, tx)
+
+    def finetune(params: nnx.State, gates: Gates, frozen: Any, key: jax.Array):
+        def body(ts, i):
+            return update(ts, frozen, jax.random.fold_in(key, i), gates)
+
+        ts, metrics = jax.lax.scan(body, train_step.init_train_state(params, tx), jnp.arange(steps))
+        return ts.params, metrics
+
+    return jax.jit(jax.vmap(finetune, in_axes=(0, 0, None, 0)))
 
 
 def make_evaluate(env: Any, graphdef: nnx.GraphDef, steps: int):

@@ -1,10 +1,12 @@
-"""CoT-RL raises the CLIPScore reward of a behaviour-cloned policy (slow: an MJX compile).
+"""CoT-RL raises the CLIPScore reward of a behaviour-cloned policy (slow: MJX compiles).
 
-The benchmark is ``experiments/cotrl_clipscore.py --fixed`` over 3 seeds on a tiny run
-(BUILD_NOTES); this test runs its measurement on one seed of a small run trained
-here (demonstrations, text encoder and phi, summarizer, behaviour cloning). It does
-not pass yet (a fall of 0.053 where it asks a rise of 0.05), so it is a strict xfail:
-it reports XPASS, and fails, once CoT-RL raises the score.
+The benchmark is ``experiments/cotrl_clipscore.py`` over 3 seeds on a tiny run, 60
+steps, the mean over 8 fixed evaluation keys of 8 worlds each (BUILD_NOTES, "CoT-RL's
+CLIPScore rise"); this test runs the same measurement on one seed of a small run
+trained here (demonstrations, text encoder and phi, summarizer, behaviour cloning).
+On that run it falls (0.459 -> 0.137 after 60 steps, this CPU) where the tiny run rises
+on every seed, so it is a strict xfail: it reports XPASS, and fails, once CoT-RL also
+raises the score from this weaker starting policy.
 """
 
 from __future__ import annotations
@@ -28,26 +30,28 @@ SETUP = [
 RISE = ["cotrl.num_envs=8", "cotrl.beam_width=8", "cotrl.beam_samples=8",
         "cotrl.advantage=group", "cotrl.lr=1e-4"]  # fmt: skip
 """The benchmark's CoT-RL setting: 8 worlds x 8 candidates, group-relative advantages."""
-STEPS = 20
-MARGIN = 0.05
-"""CLIPScore units (w = 2.5 scale). The fixed key makes the measurement deterministic:
-an update that changes nothing gives exactly 0, so a rise above the margin needs one
-that moves the policy toward higher-scoring candidates."""
+STEPS = 60
+EVAL_KEYS = 4
+MARGIN = 0.03
+"""CLIPScore units (w = 2.5 scale). Before and after are measured on the same evaluation
+keys (the same 4 x 8 worlds and sampling noise), so an update that changes nothing gives
+exactly 0, and one that climbs the wrong way (or follows noise) gives <= 0 in
+expectation; the tiny benchmark's rise is 0.061 ± 0.001 over 3 seeds."""
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 4: CoT-RL does not yet raise CLIPScore reliably; measured 0.463 -> 0.410 "
-    "on this run (BUILD_NOTES, 'CoT-RL on one fixed batch')",
+    reason="issue 4: from this small run (4 demonstrations, 40 BC steps) 60 CoT-RL steps "
+    "lower the mean CLIPScore, 0.459 -> 0.137 (BUILD_NOTES, 'CoT-RL's CLIPScore rise')",
 )
-def test_cotrl_raises_the_clipscore_of_a_cloned_policy_on_a_fixed_batch(tmp_path, expert_demo_dir):
+def test_cotrl_raises_the_mean_clipscore_of_a_cloned_policy(tmp_path, expert_demo_dir):
     import cotrl_clipscore
 
     run = tmp_path / "run"
     train.main(["--run", str(run), *SETUP, "--phases", "demos,text,summarizer,pretrain",
                 "--demos", str(expert_demo_dir)])  # fmt: skip
-    (row,) = cotrl_clipscore.measure(run, [0], STEPS, 1, RISE, fixed=True)
+    (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
     print(row)
-    assert len(row["curve"]) == STEPS + 1
+    assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
     assert row["delta"] > MARGIN, row

@@ -77,3 +77,37 @@ def test_best_of_k_executes_the_candidate_with_the_highest_clipscore(parts):
         width=k, horizon=CFG.cotrl.beam_horizon, samples=CFG.cotrl.beam_samples, carry=carry,
         prev_action=jnp.zeros(7))  # fmt: skip
     np.testing.assert_allclose(out.actions, np.clip(cand.actions[int(out.best)], -1, 1), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_cotrl_sweep_is_one_program_and_a_slot_equals_its_train_steps_alone(parts):
+    """``sweep.make_cotrl``: two models with different gates fine-tune in one compiled
+    program (none more on new keys); slot 1 equals running its gated train_steps alone."""
+    from svm_jax import sweep
+
+    env, pg, pp, sg, fg, frozen = parts
+    steps, p1 = 2, nnx.split(build(CFG, fast_rngs(7)))[1]
+    params = sweep.stack([pp, p1])
+    gates = sweep.stack([Gates.make(), Gates.make(use_depth=0.0)])
+    run = sweep.make_cotrl(CFG, env, pg, sg, fg, steps)
+    keys = jnp.stack([jax.random.key(3), jax.random.key(4)])
+    with sweep.CompileCounter() as cc:
+        out, metrics = jax.block_until_ready(run(params, gates, frozen, keys))
+    assert cc.count == 1 and metrics["clip_score"].shape == (2, steps)
+    new_keys = jax.block_until_ready(keys[::-1])  # outside the counter: slicing compiles too
+    with sweep.CompileCounter() as cc2:
+        jax.block_until_ready(run(params, gates, frozen, new_keys))
+    assert cc2.count == 0
+
+    tx = ppo.make_optimizer(CFG.cotrl)
+    update, _ = train_step.make_gated_steps(CFG, env, pg, sg, fg, tx)
+    ts = train_step.init_train_state(p1, tx)
+    alone = jax.jit(update)
+    for i in range(steps):
+        ts, m = alone(ts, frozen, jax.random.fold_in(keys[1], i), Gates.make(use_depth=0.0))
+        np.testing.assert_allclose(metrics["clip_score"][1, i], m["clip_score"], rtol=1e-4)
+    got = jax.tree.map(lambda a: np.asarray(a[1]), out)
+    diff = jax.tree.map(lambda a, b: float(np.abs(a - np.asarray(b)).max()), got, ts.params)
+    assert max(jax.tree.leaves(diff)) < 1e-3, diff
+    moved = jax.tree.map(lambda a, b: float(np.abs(a - np.asarray(b)).max()), got, p1)
+    assert max(jax.tree.leaves(moved)) > 1e-6

@@ -100,12 +100,32 @@ def make_steps(
     ``train_step(ts, frozen, key) -> (ts, metrics)``: the whole CoT-RL update.
     ``score_step(params, frozen, key) -> metrics``: its rollout, beam search and
     reward only (no update), for measuring a policy's mean CLIPScore on fixed keys.
+    Both run the full model (``Gates.make()``); ``make_gated_steps`` takes the gates
+    as an input (the ablation sweep vmaps it over variants).
     """
+    train, score = make_gated_steps(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh)
+    full = Gates.make()
+    train_step = lambda ts, frozen, key: train(ts, frozen, key, full)
+    score_step = lambda params, frozen, key: score(params, frozen, key, full)
+    return jax.jit(train_step, donate_argnums=(0,)), jax.jit(score_step)
+
+
+def make_gated_steps(
+    cfg: Config,
+    env: Any,
+    policy_graphdef: nnx.GraphDef,
+    sum_graphdef: nnx.GraphDef,
+    phi_graphdef: nnx.GraphDef,
+    tx: optax.GradientTransformation,
+    mesh: Mesh | None = None,
+):
+    """The pure, unjitted (train_step(ts, frozen, key, gates), score_step(params, frozen,
+    key, gates)) behind ``make_steps``: the policy runs with ablation ``gates`` (Gates
+    of [] arrays) in the rollout, the beam search and PPO's re-scoring."""
     c = cfg.cotrl
     b, k, t = c.num_envs, c.beam_width, c.beam_horizon
-    gates = Gates.make()
 
-    def prefix(params, states, tt, tm):
+    def prefix(params, states, tt, tm, gates):
         """Policy-driven rollout of rollout_steps in B worlds -> (states, carry [B..], prev)."""
         policy = nnx.merge(policy_graphdef, params)
 
@@ -120,7 +140,7 @@ def make_steps(
         (states, carry, prev), _ = jax.lax.scan(body, c0, None, c.rollout_steps)
         return states, carry, prev
 
-    def propose(params, key, states, tt, tm, carry, prev):
+    def propose(params, key, states, tt, tm, carry, prev, gates):
         one = lambda kk, s, x, m, cr, p: beam.beam_search_env(
             policy_graphdef, params, kk, env, s, x, m, gates,
             width=k, horizon=t, samples=c.beam_samples,
@@ -150,7 +170,7 @@ def make_steps(
         back = lambda a: jnp.moveaxis(a, 0, 1).reshape(b, k, t)
         return back(adv), back(ret)
 
-    def loss_fn(params, out, adv, ret, tt, tm, carry, prev):
+    def loss_fn(params, out, adv, ret, tt, tm, carry, prev, gates):
         one = lambda o, a, x, m, cr, p: beam.sequence_log_prob(
             policy_graphdef, params, o, a, x, m, gates, jax.tree.map(lambda v: v[None], cr), p,
             c.min_log_std,
@@ -161,32 +181,32 @@ def make_steps(
         terms = ppo.PPOTerms(logp, out.log_probs, adv, value, ret, ent, jnp.ones_like(logp))
         return ppo.ppo_loss(terms, c, use_value=c.advantage == "gae")
 
-    def candidates(params, frozen: Frozen, key: jax.Array):
+    def candidates(params, frozen: Frozen, key: jax.Array, gates: Gates):
         """Reset B worlds, run the prefix, propose K candidates each and score them."""
         k_reset, k_beam = jax.random.split(key)
         keys = sharding.constrain_batch(jax.random.split(k_reset, b), mesh)
         states = sharding.constrain_batch(jax.vmap(env.reset)(keys), mesh)
         idx = states.info["ep"].index
         tt, tm, goal = frozen.text_tokens[idx], frozen.text_mask[idx], frozen.goal_emb[idx]
-        states, carry, prev = prefix(params, states, tt, tm)
-        out = jax.lax.stop_gradient(propose(params, k_beam, states, tt, tm, carry, prev))
+        states, carry, prev = prefix(params, states, tt, tm, gates)
+        out = jax.lax.stop_gradient(propose(params, k_beam, states, tt, tm, carry, prev, gates))
         out = sharding.constrain_batch(out, mesh)
         r, r_metrics = score(frozen, out, goal)
-        return out, r, r_metrics, (tt, tm, carry, prev)
+        return out, r, r_metrics, (tt, tm, carry, prev, gates)
 
-    def score_step(params, frozen: Frozen, key: jax.Array) -> dict[str, jax.Array]:
+    def score_step(params, frozen: Frozen, key: jax.Array, gates: Gates) -> dict[str, jax.Array]:
         """The step's reward metrics without the update (same keys -> same worlds)."""
-        out, _, r_metrics, _ = candidates(params, frozen, key)
+        out, _, r_metrics, _ = candidates(params, frozen, key, gates)
         m = {name: jnp.mean(v) for name, v in r_metrics.items()}
         return m | {"success": jnp.mean(out.world.metrics["success"])}
 
-    def train_step(ts: TrainState, frozen: Frozen, key: jax.Array):
-        out, r, r_metrics, (tt, tm, carry, prev) = candidates(ts.params, frozen, key)
+    def train_step(ts: TrainState, frozen: Frozen, key: jax.Array, gates: Gates):
+        out, r, r_metrics, inputs = candidates(ts.params, frozen, key, gates)
         adv, ret = advantages(out, r)
 
         def epoch(cr, _):
             params, opt_state = cr
-            grads, m = jax.grad(loss_fn, has_aux=True)(params, out, adv, ret, tt, tm, carry, prev)
+            grads, m = jax.grad(loss_fn, has_aux=True)(params, out, adv, ret, *inputs)
             updates, opt_state = tx.update(grads, opt_state, params)
             m = m | {"grad_norm": optax.global_norm(grads)}
             return (optax.apply_updates(params, updates), opt_state), m
@@ -199,7 +219,7 @@ def make_steps(
         metrics["success"] = jnp.mean(out.world.metrics["success"])
         return TrainState(params, opt_state, ts.step + 1), metrics
 
-    return jax.jit(train_step, donate_argnums=(0,)), jax.jit(score_step)
+    return train_step, score_step
 
 
 def init_train_state(params: nnx.State, tx: optax.GradientTransformation) -> TrainState:
