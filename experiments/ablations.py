@@ -138,7 +138,7 @@ class CoTRL:
     def __init__(self, cfg, run_dir: Path, text, steps: int):
         from svm_jax.cotrl import train_step
 
-        self.cfg, self.text, self.steps = cfg, text, steps
+        self.text, self.steps = text, steps
         self.env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed)
         self.sum_graphdef, sum_params = load_summarizer(run_dir, cfg)
         t = instruction_table(text, self.env.bank.instructions, cfg.text.max_len)

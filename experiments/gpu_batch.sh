@@ -42,8 +42,9 @@ if [ "$part" = 4 ]; then
   run 580 python3 experiments/ablations.py --preset tiny --seeds 3 --run runs/tiny-noprev --out "${OUT:-experiments/results}"
 fi
 if [ "$part" = 5 ]; then
-  # the benchmark setting of tests/test_cotrl_clipscore.py (RISE), 3 seeds, the mean over 8 keys
-  run 580 python3 experiments/cotrl_clipscore.py --run runs/tiny-cot-gpu --seeds 0,1,2 --steps 20 \
+  # the benchmark setting of tests/test_cotrl_clipscore.py (RISE), 3 seeds, the mean over 8 keys;
+  # STEPS=20 for the shorter row of BUILD_NOTES
+  run 580 python3 experiments/cotrl_clipscore.py --run runs/tiny-cot-gpu --seeds 0,1,2 --steps ${STEPS:-60} \
     --eval-keys 8 --set cotrl.num_envs=8 cotrl.beam_width=8 cotrl.beam_samples=8 \
     cotrl.advantage=group cotrl.lr=1e-4
 fi

@@ -79,23 +79,8 @@ def make_train_step(*args, **kwargs):
     return make_steps(*args, **kwargs)[0]
 
 
-def make_steps(
-    cfg: Config,
-    env: Any,
-    policy_graphdef: nnx.GraphDef,
-    sum_graphdef: nnx.GraphDef,
-    phi_graphdef: nnx.GraphDef,
-    tx: optax.GradientTransformation,
-    mesh: Mesh | None = None,
-):
-    """(jit(train_step), jit(score_step)).
-
-    With a ``mesh`` (``svm_jax.sharding.make_mesh``) the B worlds, their rollouts
-    and candidates are split along "data" (B keys are split globally, then sharded,
-    so each device / host resets and simulates only its slice of the same worlds
-    one device would), the state is laid out by ``param_shardings`` and XLA reduces
-    the gradients. Place ``ts`` with ``place_params`` and ``frozen`` / ``key`` with
-    ``place_replicated``, so every call hits the one executable.
+def make_steps(*args, **kwargs):
+    """(jit(train_step), jit(score_step)); arguments as ``make_gated_steps``.
 
     ``train_step(ts, frozen, key) -> (ts, metrics)``: the whole CoT-RL update.
     ``score_step(params, frozen, key) -> metrics``: its rollout, beam search and
@@ -103,7 +88,7 @@ def make_steps(
     Both run the full model (``Gates.make()``); ``make_gated_steps`` takes the gates
     as an input (the ablation sweep vmaps it over variants).
     """
-    train, score = make_gated_steps(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh)
+    train, score = make_gated_steps(*args, **kwargs)
     full = Gates.make()
     train_step = lambda ts, frozen, key: train(ts, frozen, key, full)
     score_step = lambda params, frozen, key: score(params, frozen, key, full)
@@ -121,7 +106,15 @@ def make_gated_steps(
 ):
     """The pure, unjitted (train_step(ts, frozen, key, gates), score_step(params, frozen,
     key, gates)) behind ``make_steps``: the policy runs with ablation ``gates`` (Gates
-    of [] arrays) in the rollout, the beam search and PPO's re-scoring."""
+    of [] arrays) in the rollout, the beam search and PPO's re-scoring.
+
+    With a ``mesh`` (``svm_jax.sharding.make_mesh``) the B worlds, their rollouts
+    and candidates are split along "data" (B keys are split globally, then sharded,
+    so each device / host resets and simulates only its slice of the same worlds
+    one device would), the state is laid out by ``param_shardings`` and XLA reduces
+    the gradients. Place ``ts`` with ``place_params`` and ``frozen`` / ``key`` with
+    ``place_replicated``, so every call hits the one executable.
+    """
     c = cfg.cotrl
     b, k, t = c.num_envs, c.beam_width, c.beam_horizon
 
