@@ -11,6 +11,8 @@ it ``--reps`` times after one warm-up call. Prints one JSON line:
 * ``compile_s``: lowering + XLA compile of the whole step;
 * ``step_s``: median wall time of one step (rollout -> beam search in K MJX
   worlds -> quantize -> summarize -> CLIPScore -> PPO epochs);
+* ``peak_gb_per_device``: the largest device's peak allocated memory (GPU; None
+  on CPU, which does not report it);
 * ``env_steps_per_step`` = B * (rollout_steps + K * T) control steps, and
   ``env_steps_per_s`` = that / step_s, and ``env_steps_per_s_per_device`` = that
   / (mesh.data * mesh.fsdp).
@@ -56,6 +58,15 @@ def _median_ms(fn, reps: int) -> float:
         jax.block_until_ready(fn())
         times.append(time.perf_counter() - t0)
     return 1e3 * statistics.median(times)
+
+
+def peak_gb(mesh) -> float | None:
+    """The largest peak of allocated memory over the mesh's devices (GB), where the
+    backend reports it (GPUs do; XLA:CPU gives None)."""
+    devices = mesh.devices.flat if mesh is not None else jax.devices()[:1]
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in devices]
+    peaks = [p for p in peaks if p is not None]
+    return round(max(peaks) / 1e9, 3) if peaks else None
 
 
 def best_of_k_row(cfg, env, pg, pp, sg, fg, frozen, table, reps: int) -> dict:
@@ -125,7 +136,8 @@ def main(argv: list[str]) -> None:
         "env_steps_per_step": n_env, "env_steps_per_s": round(n_env / step_s, 2),
         "mesh_data": args.data, "mesh_fsdp": args.fsdp, "devices": args.data * args.fsdp,
         "env_steps_per_s_per_device": round(sharding.per_device(n_env / step_s, mesh), 2),
-        "clip_score": float(m["clip_score"]), "device": dev.device_kind, "platform": dev.platform,
+        "clip_score": float(m["clip_score"]), "peak_gb_per_device": peak_gb(mesh),
+        "device": dev.device_kind, "platform": dev.platform,
     }), flush=True)  # fmt: skip
     if not args.no_best_of_k:
         params = jax.device_put(ts.params, jax.devices()[0])  # one world: one device
