@@ -40,6 +40,9 @@ from svm_jax.cotrl import ppo, train_step  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
 
+CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
+"""Training-step metrics recorded per step (the row's "train" curves)."""
+
 
 def measure(
     run: Path, seeds: list[int], steps: int, eval_keys: int, overrides: list[str], fixed: bool
@@ -77,14 +80,15 @@ def measure(
     for seed in seeds:
         t0 = time.time()
         ts = train_step.init_train_state(jax.tree.map(lambda a: a.copy(), params0), tx)
-        train = []
+        train = {name: [] for name in CURVE}
         for i in range(steps):
             ts, m = step(ts, frozen, jax.random.fold_in(jax.random.key(seed), i))
-            train.append(float(m["clip_score"]))
+            for name in CURVE:
+                train[name].append(round(float(m[name]), 4))
         after = mean_score(ts.params)
         yield {"seed": seed, "steps": steps, "eval_keys": eval_keys, "before": before,
-               "after": after, "delta": after - before, "train_clip_first": train[0],
-               "train_clip_last": train[-1], "seconds": round(time.time() - t0, 1),
+               "after": after, "delta": after - before, "train_clip_first": train["clip_score"][0],
+               "train_clip_last": train["clip_score"][-1], "train": train, "seconds": round(time.time() - t0, 1),
                "device": jax.devices()[0].device_kind}  # fmt: skip
 
 
