@@ -2,7 +2,8 @@
 
     python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
         [--eval-episodes 32] [--steps 3000] [--commanded] [--holdout 8]
-        [--features raw|relative] [--families F1,F2] [--cache FILE]
+        [--features raw|relative] [--families F1,F2] [--replay] [--dart SIGMA]
+        [--cache FILE]
         [--out experiments/results]
 
 The learnability ceiling of the tabletop for behaviour cloning, without perception:
@@ -31,6 +32,17 @@ of it: proprioception, the current task's object and reference (position relativ
 to the hand, sin/cos yaw, on-table), the task family, offset, row sign and chain
 position; the other objects and the identity one-hots are dropped. It is computed
 from the state vector (``relative_features``), so the same cache serves both.
+
+``--replay`` also rolls each MLP out from the initial states of its own training
+episodes (the first ``--eval-episodes`` of them, repeated when there are fewer; the
+reset keys of ``generate``, so the worlds are exactly the demonstrated ones): closed-loop
+reproduction of what it was fitted on, against generalisation to new layouts. A
+``--cache`` must then come from the same ``--batch``.
+
+``--dart SIGMA`` generates the expert's episodes with N(0, SIGMA^2) noise on its
+executed motions while recording its own (clean) actions (DART, Laskey et al. 2017):
+the labels then include the expert's corrections from states off its nominal path,
+which a cloned policy visits once its own errors compound.
 
 ``--families`` restricts the seen split to some task families (``env.families``),
 which narrows the task distribution the MLP must generalise over.
@@ -82,10 +94,22 @@ class CommandedStateEnv(tabletop.TabletopEnv):
         return jnp.concatenate([super()._state_vector(d, ep, pos), *cmd]).astype(jnp.float32)
 
 
-def generate(env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int) -> dict:
-    """Expert episodes in state mode: S [N, T, D], A [N, T, 7], V [N, T], success [N]."""
+def episode_keys(episodes: int, batch: int) -> jax.Array:
+    """The episode keys ``generate`` rolls out [episodes] (chunk i: split(key(GEN_SEED + i)))."""
+    chunks = [
+        jax.random.split(jax.random.PRNGKey(GEN_SEED + i), batch)
+        for i in range(-(-episodes // batch))
+    ]
+    return jnp.concatenate(chunks)[:episodes]
+
+
+def generate(
+    env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int, noise: float = 0.0
+) -> dict:
+    """Expert episodes in state mode: S [N, T, D], A [N, T, 7], V [N, T], success [N].
+    ``noise``: std of the executed actions' DART noise (``rollout.make_rollout``)."""
     act, carry0 = demos.expert_actor(env)
-    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=True))
+    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=True, action_noise=noise))
     out: dict[str, list] = {"S": [], "A": [], "V": [], "success": []}
     t0 = time.time()
     for i in range(-(-episodes // batch)):
@@ -229,6 +253,13 @@ def main() -> None:
         "--holdout", type=int, default=8, help="successful episodes held out for a test MSE"
     )
     ap.add_argument("--features", choices=("raw", "relative"), default="raw")
+    ap.add_argument(
+        "--dart",
+        type=float,
+        default=0.0,
+        help="std of noise on the expert's executed motions (labels stay clean)",
+    )
+    ap.add_argument("--replay", action="store_true", help="also roll out on the training episodes")
     ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
     ap.add_argument("--cache", default="", help="npz of generated episodes (read if present)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
@@ -246,7 +277,7 @@ def main() -> None:
             data = {k: z[k] for k in z.files}
         print(f"expert episodes from {cache}", flush=True)
     else:
-        data = generate(env, args.episodes, args.batch, steps)
+        data = generate(env, args.episodes, args.batch, steps, args.dart)
         if cache:
             np.savez(cache, **data)
     expert = ci95(data["success"])
@@ -270,11 +301,22 @@ def main() -> None:
     xh, yh = holdout_pairs(data, args.holdout)
     xh = feats(xh)
 
-    def evaluate(params, mse, pairs, label):
+    all_keys = episode_keys(len(data["success"]), args.batch)
+
+    def replay(params, n):
+        """Success over the first min(n, E) training episodes, rolled out from their own
+        initial states (keys cycled to E so the compiled rollout is shared)."""
+        ok = np.flatnonzero(data["success"] > 0)
+        train = ok[: max(len(ok) - args.holdout, 0)][:n][: args.eval_episodes]
+        final, _ = run(all_keys[np.resize(train, args.eval_episodes)], params)
+        return ci95(np.asarray(final.metrics["success"])[: len(train)])
+
+    def evaluate(params, mse, pairs, label, n=0):
         t0 = time.time()
         final, _ = run(keys, params)
         m = {k: np.asarray(v) for k, v in final.metrics.items()}
         s, e = ci95(m["success"]), ci95(m["spatial_error_cm"])
+        r = replay(params, n) if args.replay and n else (math.nan, math.nan)
         held = (
             float(np.mean((np.asarray(mlp_action(params, xh)) - yh) ** 2)) if len(xh) else math.nan
         )
@@ -282,12 +324,13 @@ def main() -> None:
                      "heldout_mse": round(held, 4),
                      "success": round(100 * s[0], 1), "success_ci": round(100 * s[1], 1),
                      "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
+                     "replay_success": round(100 * r[0], 1), "replay_success_ci": round(100 * r[1], 1),
                      "seconds": round(time.time() - t0)})  # fmt: skip
         print(rows[-1], flush=True)
 
     for n in sizes:
         x, y = demo_pairs(data, n, args.holdout)
-        evaluate(*fit(feats(x), y, args.steps, seed=0), str(n))
+        evaluate(*fit(feats(x), y, args.steps, seed=0), str(n), n)
     if args.dagger:
         dagger = make_dagger_rollout(env, steps, feats)
         x, y = demo_pairs(data, sizes[-1], args.holdout)
@@ -306,6 +349,8 @@ def main() -> None:
         "relative_" if args.features == "relative" else ""
     )
     variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
+    variant += "replay_" if args.replay else ""
+    variant += f"dart{args.dart:g}_" if args.dart else ""
     stem = out / f"bc_state_{variant}{args.preset}"
     with open(stem.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -318,7 +363,8 @@ def main() -> None:
             f"{f', families {args.families}' if args.families else ''}, preset {args.preset}",
             args.preset,
         ),
-        f"- expert: {args.episodes} seen-split episodes in state mode, success "
+        f"- expert: {args.episodes} seen-split episodes in state mode"
+        f"{f' with DART noise {args.dart:g} on its executed motions' if args.dart else ''}, success "
         f"{100 * expert[0]:.1f} ± {100 * expert[1]:.1f} %; an MLP (3 x 256) per row, fitted by "
         f"MSE ({args.steps} Adam steps, batch 512) on the first N successful episodes",
         f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "
@@ -327,12 +373,23 @@ def main() -> None:
         f"({len(xh)} pairs); their action variance (7 dims pooled) is "
         f"{float(np.var(yh)) if len(yh) else math.nan:.3f}",
         "",
-        "| demonstrations | state-action pairs | train MSE | held-out MSE | seen success % | spatial error cm |",
-        "|---|---|---|---|---|---|",
+        *(
+            [
+                f"- replay: each MLP rolled out from the initial states of its first "
+                f"{args.eval_episodes} (or fewer) training episodes"
+            ]
+            if args.replay
+            else []
+        ),
+        "",
+        "| demonstrations | state-action pairs | train MSE | held-out MSE | seen success % | spatial error cm |"
+        + (" training episodes replayed: success % |" if args.replay else ""),
+        "|---|---|---|---|---|---|" + ("---|" if args.replay else ""),
     ]
     for r in rows:
         lines.append(f"| {r['demos']} | {r['pairs']} | {r['train_mse']} | {r['heldout_mse']} | {r['success']} ± "
-                     f"{r['success_ci']} | {r['spatial_error_cm']} ± {r['spatial_error_ci']} |")  # fmt: skip
+                     f"{r['success_ci']} | {r['spatial_error_cm']} ± {r['spatial_error_ci']} |"
+                     + (f" {r['replay_success']} ± {r['replay_success_ci']} |" if args.replay else ""))  # fmt: skip
     stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
     print(f"wrote {stem}.md / .csv")
 

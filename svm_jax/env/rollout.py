@@ -25,8 +25,15 @@ class Trajectory(NamedTuple):
     valid: jax.Array
 
 
-def make_rollout(env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = True):
+def make_rollout(
+    env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = True, action_noise: float = 0.0
+):
     """A jittable ``run(keys [B], carry0, variant=None) -> (final State, Trajectory)``.
+
+    ``action_noise`` > 0 executes the actor's action plus N(0, action_noise^2) on the
+    six motion components (the gripper command stays as given) and records the
+    actor's own action: noise injection for imitation (DART, Laskey et al. 2017), so a
+    feedback expert's labels include its corrections from states just off its path.
 
     ``carry0`` is the actor's initial carry for one environment (broadcast over B);
     ``variant`` a ``tabletop.Variant`` (task bank and observation noise; None = the
@@ -42,7 +49,11 @@ def make_rollout(env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = Tr
         def body(c, k):
             state, carry, alive = c
             action, carry = act(state, carry, k)
-            nxt = env.step(state, action)
+            executed = action
+            if action_noise > 0:
+                noise = action_noise * jax.random.normal(jax.random.fold_in(k, 1), action.shape)
+                executed = jnp.clip(action + noise.at[6:].set(0.0), -1.0, 1.0)
+            nxt = env.step(state, executed)
             out = (state.obs if record_obs else None, action, nxt.reward, alive)
             frozen = jax.tree.map(
                 lambda a, b: jnp.where(alive > 0, a, b), nxt.metrics, state.metrics
