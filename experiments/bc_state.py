@@ -350,7 +350,7 @@ def main() -> None:
     )
     variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
     variant += "replay_" if args.replay else ""
-    variant += f"dart{args.dart:g}_" if args.dart else ""
+    variant += f"dart{args.dart:g}_".replace(".", "p") if args.dart else ""  # no dot: with_suffix
     stem = out / f"bc_state_{variant}{args.preset}"
     with open(stem.with_suffix(".csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))

@@ -266,7 +266,12 @@ class CotrlConfig:
     std (every step of a candidate shares it; no critic, the value loss is off)."""
     clip_eps: float = 0.2
     value_coef: float = 0.5
-    entropy_coef: float = 0.01
+    entropy_coef: float = 0.0
+    """Weight of PPO's entropy bonus. 0, as in the continuous-action PPO defaults of
+    Stable-Baselines3 and CleanRL: ``min_log_std`` already keeps the search exploring,
+    and at 0.01 the bonus's steady gradient (AdamW turns a consistent small gradient
+    into full-size steps, through the trunk the mean shares) widened the policy by
+    0.5 nats in 30 steps while its CLIPScore fell 0.459 -> 0.141 (BUILD_NOTES, CoT-RL)."""
     gamma: float = 0.99
     gae_lambda: float = 0.95
     lr: float = 3e-4
