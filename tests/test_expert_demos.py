@@ -140,3 +140,29 @@ def test_push_depth_is_the_footprint_on_the_push_line(state_env):
             want = _ray_exit(c.min(0), c.max(0), d_body)
             assert got == pytest.approx(want, abs=1e-5), (o.shape, yaw, ang)
             assert got <= rear + 1e-6, o.shape
+
+
+@pytest.mark.slow  # one more compiled state-mode rollout (~1-2 min on 2 cores)
+def test_action_noise_moves_the_arm_and_records_the_actors_clean_action(state_env):
+    """DART noise (``make_rollout(action_noise=)``): a still actor (zero motion, gripper
+    open) records exactly its own action, while the executed noisy motions move the hand."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from svm_jax.env import rollout
+
+    still = jnp.zeros((7,)).at[6].set(1.0)
+    act = lambda state, carry, key: (still, carry)
+    keys = jax.random.split(jax.random.key(0), 2)
+    hand = lambda final: np.asarray(final.obs[:, :3])  # proprio leads the state vector
+    runs = {
+        noise: jax.jit(
+            rollout.make_rollout(state_env, act, 6, record_obs=False, action_noise=noise)
+        )(keys, ())
+        for noise in (0.0, 0.5)
+    }
+    for _, traj in runs.values():
+        np.testing.assert_array_equal(np.asarray(traj.action), np.broadcast_to(still, (2, 6, 7)))
+    moved = np.linalg.norm(hand(runs[0.5][0]) - hand(runs[0.0][0]), axis=-1)
+    assert np.all(moved > 0.005), moved  # 6 steps of N(0, (0.5 * 2 cm)^2) per axis
