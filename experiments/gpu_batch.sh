@@ -44,7 +44,8 @@ fi
 if [ "$part" = 5 ]; then
   # the benchmark setting of tests/test_cotrl_clipscore.py (RISE), 3 seeds, the mean over 8 keys;
   # STEPS=20 for the shorter row of BUILD_NOTES. Its recorded rows used PPO's entropy bonus at
-  # 0.01, the default then: EXTRA=cotrl.entropy_coef=0.01 repeats them (the default is now 0)
+  # 0.01, the default when runs/tiny-cot-gpu was made, which its config.json keeps; the default
+  # is now 0: EXTRA=cotrl.entropy_coef=0.0 measures that
   run 580 python3 experiments/cotrl_clipscore.py --run runs/tiny-cot-gpu --seeds 0,1,2 --steps ${STEPS:-60} \
     --eval-keys 8 --set cotrl.num_envs=8 cotrl.beam_width=8 cotrl.beam_samples=8 \
     cotrl.advantage=group cotrl.lr=1e-4 ${EXTRA:-}
