@@ -6,10 +6,10 @@ CLIPScore rise"); this test runs the same measurement on one seed of a small run
 trained here (demonstrations, text encoder and phi, summarizer, behaviour cloning).
 On that run, with PPO's entropy bonus at 0.01 (the default then), it fell (0.459 -> 0.137
 after 60 steps, 0.141 after 30; the policy's entropy rose 0.5 nats in 30 steps) where the
-tiny run rises on every seed. With the bonus off (now the default) 30 steps hold it,
-0.459 -> 0.445, but do not raise it; 60 steps have not been measured on this run yet, so
-it stays a strict xfail: it reports XPASS, and fails, once CoT-RL raises the score from
-this weaker starting policy.
+tiny run rises on every seed. With the bonus off (now the default) it still falls,
+less: 0.459 -> 0.445 after 30 steps, 0.320 after 60 (the training batches' CLIPScore
+rose, 0.347 -> 0.408 mean over the first / last 30 steps). So it stays a strict xfail:
+it reports XPASS, and fails, once CoT-RL raises the score from this weaker policy.
 """
 
 from __future__ import annotations
@@ -45,9 +45,9 @@ expectation; the tiny benchmark's rise is 0.061 ± 0.001 over 3 seeds."""
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 4: from this small run (4 demonstrations, 40 BC steps) CoT-RL does not "
-    "raise the mean CLIPScore: 0.459 -> 0.445 after 30 steps without the entropy bonus, "
-    "0.137 after 60 with it (BUILD_NOTES, 'CoT-RL's CLIPScore rise')",
+    reason="issue 4: from this small run (4 demonstrations, 40 BC steps) 60 CoT-RL steps "
+    "lower the mean CLIPScore: 0.459 -> 0.320 without the entropy bonus, 0.137 with it "
+    "(BUILD_NOTES, 'CoT-RL's CLIPScore rise')",
 )
 def test_cotrl_raises_the_mean_clipscore_of_a_cloned_policy(tmp_path, expert_demo_dir):
     import cotrl_clipscore
