@@ -94,13 +94,14 @@ class CommandedStateEnv(tabletop.TabletopEnv):
         return jnp.concatenate([super()._state_vector(d, ep, pos), *cmd]).astype(jnp.float32)
 
 
+def chunk_keys(i: int, batch: int) -> jax.Array:
+    """The episode keys [batch] of ``generate``'s chunk i."""
+    return jax.random.split(jax.random.PRNGKey(GEN_SEED + i), batch)
+
+
 def episode_keys(episodes: int, batch: int) -> jax.Array:
-    """The episode keys ``generate`` rolls out [episodes] (chunk i: split(key(GEN_SEED + i)))."""
-    chunks = [
-        jax.random.split(jax.random.PRNGKey(GEN_SEED + i), batch)
-        for i in range(-(-episodes // batch))
-    ]
-    return jnp.concatenate(chunks)[:episodes]
+    """The keys [episodes] that ``generate(..., episodes, batch, ...)`` rolled out."""
+    return jnp.concatenate([chunk_keys(i, batch) for i in range(-(-episodes // batch))])[:episodes]
 
 
 def generate(
@@ -113,7 +114,7 @@ def generate(
     out: dict[str, list] = {"S": [], "A": [], "V": [], "success": []}
     t0 = time.time()
     for i in range(-(-episodes // batch)):
-        final, traj = run(jax.random.split(jax.random.PRNGKey(GEN_SEED + i), batch), carry0)
+        final, traj = run(chunk_keys(i, batch), carry0)
         for k, v in (("S", traj.obs), ("A", traj.action), ("V", traj.valid)):
             out[k].append(np.asarray(v))
         out["success"].append(np.asarray(final.metrics["success"]))
@@ -350,9 +351,9 @@ def main() -> None:
     )
     variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
     variant += "replay_" if args.replay else ""
-    variant += f"dart{args.dart:g}_".replace(".", "p") if args.dart else ""  # no dot: with_suffix
+    variant += f"dart{args.dart:g}_".replace(".", "p") if args.dart else ""
     stem = out / f"bc_state_{variant}{args.preset}"
-    with open(stem.with_suffix(".csv"), "w", newline="") as f:
+    with open(f"{stem}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
@@ -390,7 +391,7 @@ def main() -> None:
         lines.append(f"| {r['demos']} | {r['pairs']} | {r['train_mse']} | {r['heldout_mse']} | {r['success']} ± "
                      f"{r['success_ci']} | {r['spatial_error_cm']} ± {r['spatial_error_ci']} |"
                      + (f" {r['replay_success']} ± {r['replay_success_ci']} |" if args.replay else ""))  # fmt: skip
-    stem.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    Path(f"{stem}.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {stem}.md / .csv")
 
 

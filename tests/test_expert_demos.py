@@ -148,7 +148,6 @@ def test_action_noise_moves_the_arm_and_records_the_actors_clean_action(state_en
     open) records exactly its own action, while the executed noisy motions move the hand."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
 
     from svm_jax.env import rollout
 

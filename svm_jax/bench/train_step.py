@@ -63,8 +63,7 @@ def _median_ms(fn, reps: int) -> float:
 def peak_gb(mesh) -> float | None:
     """The largest peak of allocated memory over the mesh's devices (GB), where the
     backend reports it (GPUs do; XLA:CPU gives None)."""
-    devices = mesh.devices.flat if mesh is not None else jax.devices()[:1]
-    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in devices]
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in mesh.devices.flat]
     peaks = [p for p in peaks if p is not None]
     return round(max(peaks) / 1e9, 3) if peaks else None
 
