@@ -312,6 +312,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-transformer", action="store_true",
                     help="skip the transformer swap-in (its two compiles); its row says so")  # fmt: skip
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
+    ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=V",
+                    help="override the run's stored config (e.g. cotrl.entropy_coef=0.0)")  # fmt: skip
     args = ap.parse_args(argv)
     run_dir = Path(args.run or f"runs/{args.preset}")
     if not (run_dir / "config.json").exists():
@@ -319,6 +321,7 @@ def main(argv: list[str] | None = None) -> None:
                          f"`python -m svm_jax.train --preset {args.preset} --run {run_dir} "
                          f"--phases demos,text,summarizer` first (or pass --run)")  # fmt: skip
     cfg = config_lib.from_dict(json.loads((run_dir / "config.json").read_text()))
+    cfg = config_lib.apply_overrides(cfg, args.set)
     if cfg.name != args.preset:
         raise SystemExit(f"ablations: {run_dir} is a {cfg.name!r} run, not {args.preset!r}")
     steps = args.bc_steps or cfg.train.bc_steps
@@ -403,7 +406,7 @@ def main(argv: list[str] | None = None) -> None:
         + (
             f"(the compiled train_step: {cfg.cotrl.num_envs} worlds x {cfg.cotrl.beam_width} "
             f"candidates x {cfg.cotrl.beam_horizon} steps, {cfg.cotrl.advantage} advantages, lr "
-            f"{cfg.cotrl.lr:g}) except *w/o CoT-RL*, the full model's pretrained policy"
+            f"{cfg.cotrl.lr:g}, entropy bonus {cfg.cotrl.entropy_coef:g}) except *w/o CoT-RL*, the full model's pretrained policy"
             if cotrl_steps
             else "(`--cotrl-steps 0`), so every row is a pretrained policy and "
             "*w/o CoT-RL* equals the full model by construction"

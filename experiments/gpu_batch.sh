@@ -39,7 +39,9 @@ if [ "$part" = 3 ]; then
   run 550 python3 -m svm_jax.bench train_step --preset paper --no-best-of-k
 fi
 if [ "$part" = 4 ]; then
-  run 580 python3 experiments/ablations.py --preset tiny --seeds 3 --run runs/tiny-noprev --out "${OUT:-experiments/results}"
+  # runs/tiny-noprev/config.json keeps the entropy bonus 0.01 of the day it was made; the default is now 0
+  run 580 python3 experiments/ablations.py --preset tiny --seeds 3 --run runs/tiny-noprev --out "${OUT:-experiments/results}" \
+    --set cotrl.entropy_coef=0.0 ${EXTRA:-}
 fi
 if [ "$part" = 5 ]; then
   # the benchmark setting of tests/test_cotrl_clipscore.py (RISE), 3 seeds, the mean over 8 keys;
