@@ -15,7 +15,11 @@ CLIPScore on that key, before the first and after the last update: a paired,
 low-variance check of the update's direction (no score program is compiled).
 
 Prints one JSON line per seed ({"seed", "before", "after", "delta", ...}) and a
-summary line with the mean delta and its 95 % interval over seeds. The run's
+summary line with the mean delta and its 95 % interval over seeds. Each seed's line
+also has the per-key scores, ``delta_ci95`` (the paired interval of its delta over the
+evaluation keys: the measurement's own noise, which the interval over seeds misses
+when the seeds share the "before") and ``train_slope`` (the least-squares trend of the
+training batches' CLIPScore per step, with its 95 % half-width). The run's
 config gives every size; ``--set`` overrides cotrl fields (e.g. cotrl.lr=1e-3).
 """
 
@@ -38,10 +42,30 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.agent import instruction_table  # noqa: E402
 from svm_jax.cotrl import ppo, train_step  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
+from svm_jax.evaluate import ci95  # noqa: E402
 from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
 
 CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
 """Training-step metrics recorded per step (the row's "train" curves)."""
+
+
+def paired_ci95(d: np.ndarray) -> float:
+    """Half-width of the normal-approximation 95 % interval of mean(d) over the evaluation
+    keys (the per-key differences after - before on the same worlds; nan for one key)."""
+    return ci95(d)[1]
+
+
+def slope(y: list[float]) -> list[float]:
+    """Least-squares slope of y over its steps and the slope's 95 % half-width (normal
+    approximation): the trend of the training batches' CLIPScore (new worlds every step)."""
+    y_ = np.asarray(y, np.float64)
+    if len(y_) < 3:
+        return [float("nan"), float("nan")]
+    x = np.arange(len(y_), dtype=np.float64)
+    b, a = np.polyfit(x, y_, 1)
+    resid = y_ - (a + b * x)
+    se = math.sqrt(resid @ resid / (len(y_) - 2) / ((x - x.mean()) @ (x - x.mean())))
+    return [round(float(b), 5), round(1.96 * se, 5)]
 
 
 def measure(
@@ -60,8 +84,8 @@ def measure(
     step, score = train_step.make_steps(cfg, env, g, sg, text.phi_graphdef, tx)
     keys = [jax.random.fold_in(jax.random.key(12345), i) for i in range(eval_keys)]
 
-    def mean_score(params):
-        return float(np.mean([float(score(params, frozen, k)["clip_score"]) for k in keys]))
+    def key_scores(params):
+        return np.asarray([float(score(params, frozen, k)["clip_score"]) for k in keys])
 
     if fixed:
         for seed in seeds:
@@ -76,7 +100,8 @@ def measure(
                    "curve": [round(v, 4) for v in curve], "seconds": round(time.time() - t0, 1),
                    "device": jax.devices()[0].device_kind}  # fmt: skip
         return
-    before = mean_score(params0)
+    before_k = key_scores(params0)
+    before = float(before_k.mean())
     for seed in seeds:
         t0 = time.time()
         ts = train_step.init_train_state(jax.tree.map(lambda a: a.copy(), params0), tx)
@@ -85,9 +110,13 @@ def measure(
             ts, m = step(ts, frozen, jax.random.fold_in(jax.random.key(seed), i))
             for name in CURVE:
                 train[name].append(round(float(m[name]), 4))
-        after = mean_score(ts.params)
+        after_k = key_scores(ts.params)
+        after = float(after_k.mean())
         yield {"seed": seed, "steps": steps, "eval_keys": eval_keys, "before": before,
-               "after": after, "delta": after - before, "train_clip_first": train["clip_score"][0],
+               "after": after, "delta": after - before,
+               "delta_ci95": paired_ci95(after_k - before_k),
+               "before_keys": before_k.round(4).tolist(), "after_keys": after_k.round(4).tolist(),
+               "train_slope": slope(train["clip_score"]), "train_clip_first": train["clip_score"][0],
                "train_clip_last": train["clip_score"][-1], "train": train, "seconds": round(time.time() - t0, 1),
                "device": jax.devices()[0].device_kind}  # fmt: skip
 

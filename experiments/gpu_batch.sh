@@ -49,6 +49,6 @@ if [ "$part" = 5 ]; then
   # 0.01, the default when runs/tiny-cot-gpu was made, which its config.json keeps; the default
   # is now 0: EXTRA=cotrl.entropy_coef=0.0 measures that
   run 580 python3 experiments/cotrl_clipscore.py --run runs/tiny-cot-gpu --seeds 0,1,2 --steps ${STEPS:-60} \
-    --eval-keys 8 --set cotrl.num_envs=8 cotrl.beam_width=8 cotrl.beam_samples=8 \
+    --eval-keys ${KEYS:-8} --set cotrl.num_envs=8 cotrl.beam_width=8 cotrl.beam_samples=8 \
     cotrl.advantage=group cotrl.lr=1e-4 ${EXTRA:-}
 fi
