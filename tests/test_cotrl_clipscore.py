@@ -10,6 +10,12 @@ tiny run rises on every seed. With the bonus off (now the default) it still fall
 less: 0.459 -> 0.445 after 30 steps, 0.320 after 60 (the training batches' CLIPScore
 rose, 0.347 -> 0.408 mean over the first / last 30 steps). So it stays a strict xfail:
 it reports XPASS, and fails, once CoT-RL raises the score from this weaker policy.
+
+``test_cotrl_raises_the_mean_clipscore_on_the_tiny_preset`` is the issue's test: a
+tiny-preset run trained here with the preset's own sizes (32 expert demonstrations,
+150 BC steps), then the benchmark's measurement on seed 0 with the current defaults
+(no entropy bonus). The same measurement on a copy of such a run, this CPU:
+0.263 -> 0.384 after 60 steps (+0.120; BUILD_NOTES, item 5).
 """
 
 from __future__ import annotations
@@ -55,6 +61,18 @@ def test_cotrl_raises_the_mean_clipscore_of_a_cloned_policy(tmp_path, expert_dem
     run = tmp_path / "run"
     train.main(["--run", str(run), *SETUP, "--phases", "demos,text,summarizer,pretrain",
                 "--demos", str(expert_demo_dir)])  # fmt: skip
+    (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
+    print(row)
+    assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
+    assert row["delta"] > MARGIN, row
+
+
+@pytest.mark.slow
+def test_cotrl_raises_the_mean_clipscore_on_the_tiny_preset(tmp_path):
+    import cotrl_clipscore
+
+    run = tmp_path / "run"
+    train.main(["--run", str(run), "--phases", "demos,text,summarizer,pretrain"])
     (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
     print(row)
     assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
