@@ -1,7 +1,7 @@
 """How many demonstrations does behaviour cloning need here, given perfect state?
 
     python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
-        [--eval-episodes 32] [--steps 3000] [--commanded] [--holdout 8]
+        [--eval-episodes 32] [--steps 3000] [--commanded] [--phase] [--holdout 8]
         [--features raw|relative] [--families F1,F2] [--replay] [--dart SIGMA]
         [--cache FILE]
         [--out experiments/results]
@@ -18,6 +18,12 @@ rollout serves all of them (the MLP's parameters are the actor's carry).
 from the hand, over the 5 cm leash, and the target rotation's first two columns),
 which the expert steers and the observation otherwise lacks; it writes
 ``bc_state_commanded_<preset>.*``.
+
+``--phase`` appends the scripted expert's hidden state (the phase of its state
+machine, its primitive index, its phase timer), computed by an expert run alongside
+on the states the driver reaches (``OraclePhase``): an oracle that tells whether the
+cloned policies fail for want of the history the expert's actions depend on. It
+writes ``bc_state_phase_<preset>.*``.
 
 ``--dagger I`` then runs I rounds of DAgger from the largest size: the current MLP
 drives ``--batch`` new episodes while the expert labels every visited state, the
@@ -92,6 +98,39 @@ class CommandedStateEnv(tabletop.TabletopEnv):
             ep.target_rot[:, 1],
         ]
         return jnp.concatenate([super()._state_vector(d, ep, pos), *cmd]).astype(jnp.float32)
+
+
+class OraclePhase:
+    """Mixin (``--phase``): the state vector plus the scripted expert's hidden state, the
+    one-hot phase of its state machine, its primitive index and its phase timer (steps /
+    60). An expert runs alongside in ``State.info["expert"]`` on whatever states the
+    driver (the expert itself or a cloned MLP) reaches, so the columns mean the same in
+    the demonstrations and in the MLP's closed loop. It answers one question: do the
+    cloned policies fail because the expert's actions depend on history that no state
+    holds? (An oracle, not a policy input a deployed robot would have.)"""
+
+    N_PHASES = 8
+    """The pick-and-place phases (a push has 5; ``expert.Expert.act``)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.expert = expert_lib.Expert(self)
+
+    def _with_phase(self, state, es: expert_lib.ExpertState):
+        cols = [
+            jax.nn.one_hot(es.phase, self.N_PHASES),
+            es.prim.astype(jnp.float32)[None],
+            jnp.minimum(es.timer, 60).astype(jnp.float32)[None] / 60.0,
+        ]
+        obs = jnp.concatenate([state.obs, *cols]).astype(jnp.float32)
+        return state.replace(obs=obs, info=dict(state.info, expert=es))
+
+    def reset_in(self, variant, rng):
+        return self._with_phase(super().reset_in(variant, rng), expert_lib.init())
+
+    def step(self, state, action):
+        _, es = self.expert.act(state, state.info["expert"])  # its next phase, from state
+        return self._with_phase(super().step(state, action), es)
 
 
 def chunk_keys(i: int, batch: int) -> jax.Array:
@@ -244,6 +283,8 @@ def main() -> None:
     ap.add_argument("--eval-episodes", type=int, default=32)
     ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
     ap.add_argument("--commanded", action="store_true", help="add the commanded pose")
+    ap.add_argument("--phase", action="store_true",
+                    help="add the expert's hidden state (an oracle: see OraclePhase)")  # fmt: skip
     ap.add_argument(
         "--dagger",
         type=int,
@@ -270,13 +311,19 @@ def main() -> None:
     cfg = dataclasses.replace(
         config_lib.get_preset(args.preset).env, obs_mode="state", families=args.families
     )
-    env = (CommandedStateEnv if args.commanded else tabletop.TabletopEnv)(cfg, "seen", seed=0)
+    base = CommandedStateEnv if args.commanded else tabletop.TabletopEnv
+    env_cls = type("StateEnv", (OraclePhase, base), {}) if args.phase else base
+    env = env_cls(cfg, "seen", seed=0)
     steps = env.cfg.episode_steps
     cache = Path(args.cache) if args.cache else None
     if cache and cache.exists():
         with np.load(cache) as z:
             data = {k: z[k] for k in z.files}
         print(f"expert episodes from {cache}", flush=True)
+        dim = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+        if data["S"].shape[-1] != dim:
+            raise SystemExit(f"bc_state: {cache} holds {data['S'].shape[-1]}-D states, this "
+                             f"env's are {dim}-D (made with other --commanded / --phase?)")  # fmt: skip
     else:
         data = generate(env, args.episodes, args.batch, steps, args.dart)
         if cache:
@@ -346,8 +393,10 @@ def main() -> None:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    variant = ("commanded_" if args.commanded else "") + (
-        "relative_" if args.features == "relative" else ""
+    variant = (
+        ("commanded_" if args.commanded else "")
+        + ("phase_" if args.phase else "")
+        + ("relative_" if args.features == "relative" else "")
     )
     variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
     variant += "replay_" if args.replay else ""
@@ -360,6 +409,7 @@ def main() -> None:
     lines = [
         provenance.header(
             f"Behaviour cloning from perfect state{' + commanded pose' if args.commanded else ''}"
+            f"{' + the expert phase (oracle)' if args.phase else ''}"
             f"{', task-relative features' if args.features == 'relative' else ''}"
             f"{f', families {args.families}' if args.families else ''}, preset {args.preset}",
             args.preset,

@@ -148,6 +148,42 @@ def test_bc_state_fits_and_refuses_too_few_successful_episodes():
         bc.demo_pairs(data, 4, holdout=1)
 
 
+@pytest.mark.slow
+def test_bc_state_oracle_phase_columns_follow_the_driving_expert():
+    """``--phase``: the expert run alongside in the env reports, at every step, the phase,
+    primitive and timer of the expert that drives (the same states, the same machine)."""
+    import dataclasses
+
+    import jax
+
+    from svm_jax import config as config_lib
+    from svm_jax.env import expert as expert_lib
+    from svm_jax.env import tabletop
+
+    bc = _script("bc_state")
+    cfg = dataclasses.replace(config_lib.get_preset("tiny").env, obs_mode="state")
+    env = type("StateEnv", (bc.OraclePhase, tabletop.TabletopEnv), {})(cfg, "seen", seed=0)
+    ex = expert_lib.Expert(env)
+
+    def run(key):
+        def body(c, _):
+            state, es = c
+            seen = (state.obs[-10:-2].argmax(), state.obs[-2], state.obs[-1] * 60.0)
+            a, es_next = ex.act(state, es)
+            return (env.step(state, a), es_next), (seen, (es.phase, es.prim, es.timer))
+
+        _, out = jax.lax.scan(body, (env.reset(key), expert_lib.init()), None, 60)
+        return out
+
+    (phase, prim, timer), (want_phase, want_prim, want_timer) = jax.jit(jax.vmap(run))(
+        jax.random.split(jax.random.PRNGKey(3), 2)
+    )
+    np.testing.assert_array_equal(phase, want_phase)
+    np.testing.assert_array_equal(prim, want_prim)
+    np.testing.assert_allclose(timer, np.minimum(want_timer, 60), atol=1e-4)
+    assert int(np.max(want_phase)) >= 1  # the machine moved on within 60 steps
+
+
 def test_bc_state_relative_features_pick_the_task_objects():
     import jax.numpy as jnp
 
