@@ -7,7 +7,8 @@
 #   4: the tiny ablation sweep (Table 2) from a carried run directory: also carry runs/tiny-noprev
 #      (made by python -m svm_jax.train --run runs/tiny-noprev --phases demos,text,summarizer)
 #   5: CoT-RL's CLIPScore rise (issue 4) from a carried pretrained run: also carry runs/tiny-cot-gpu
-#      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run)
+#      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run);
+#      KEYS=32 for more evaluation keys (each seed's line gives the paired interval over them)
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
