@@ -109,16 +109,13 @@ class OraclePhase:
     cloned policies fail because the expert's actions depend on history that no state
     holds? (An oracle, not a policy input a deployed robot would have.)"""
 
-    N_PHASES = 8
-    """The pick-and-place phases (a push has 5; ``expert.Expert.act``)."""
-
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.expert = expert_lib.Expert(self)
 
     def _with_phase(self, state, es: expert_lib.ExpertState):
         cols = [
-            jax.nn.one_hot(es.phase, self.N_PHASES),
+            jax.nn.one_hot(es.phase, expert_lib.N_PHASES),
             es.prim.astype(jnp.float32)[None],
             jnp.minimum(es.timer, 60).astype(jnp.float32)[None] / 60.0,
         ]

@@ -49,12 +49,6 @@ CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
 """Training-step metrics recorded per step (the row's "train" curves)."""
 
 
-def paired_ci95(d: np.ndarray) -> float:
-    """Half-width of the normal-approximation 95 % interval of mean(d) over the evaluation
-    keys (the per-key differences after - before on the same worlds; nan for one key)."""
-    return ci95(d)[1]
-
-
 def slope(y: list[float]) -> list[float]:
     """Least-squares slope of y over its steps and the slope's 95 % half-width (normal
     approximation): the trend of the training batches' CLIPScore (new worlds every step)."""
@@ -114,7 +108,7 @@ def measure(
         after = float(after_k.mean())
         yield {"seed": seed, "steps": steps, "eval_keys": eval_keys, "before": before,
                "after": after, "delta": after - before,
-               "delta_ci95": paired_ci95(after_k - before_k),
+               "delta_ci95": ci95(after_k - before_k)[1],
                "before_keys": before_k.round(4).tolist(), "after_keys": after_k.round(4).tolist(),
                "train_slope": slope(train["clip_score"]), "train_clip_first": train["clip_score"][0],
                "train_clip_last": train["clip_score"][-1], "train": train, "seconds": round(time.time() - t0, 1),

@@ -48,6 +48,16 @@ exactly 0, and one that climbs the wrong way (or follows noise) gives <= 0 in
 expectation; the tiny benchmark's rise is 0.061 ± 0.001 over 3 seeds."""
 
 
+def _assert_rise(run):
+    """The benchmark's measurement on seed 0: the mean CLIPScore rises by more than MARGIN."""
+    import cotrl_clipscore
+
+    (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
+    print(row)
+    assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
+    assert row["delta"] > MARGIN, row
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
@@ -56,24 +66,14 @@ expectation; the tiny benchmark's rise is 0.061 ± 0.001 over 3 seeds."""
     "(BUILD_NOTES, 'CoT-RL's CLIPScore rise')",
 )
 def test_cotrl_raises_the_mean_clipscore_of_a_cloned_policy(tmp_path, expert_demo_dir):
-    import cotrl_clipscore
-
     run = tmp_path / "run"
     train.main(["--run", str(run), *SETUP, "--phases", "demos,text,summarizer,pretrain",
                 "--demos", str(expert_demo_dir)])  # fmt: skip
-    (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
-    print(row)
-    assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
-    assert row["delta"] > MARGIN, row
+    _assert_rise(run)
 
 
 @pytest.mark.slow
 def test_cotrl_raises_the_mean_clipscore_on_the_tiny_preset(tmp_path):
-    import cotrl_clipscore
-
     run = tmp_path / "run"
     train.main(["--run", str(run), "--phases", "demos,text,summarizer,pretrain"])
-    (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
-    print(row)
-    assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
-    assert row["delta"] > MARGIN, row
+    _assert_rise(run)

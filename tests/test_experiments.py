@@ -168,7 +168,8 @@ def test_bc_state_oracle_phase_columns_follow_the_driving_expert():
     def run(key):
         def body(c, _):
             state, es = c
-            seen = (state.obs[-10:-2].argmax(), state.obs[-2], state.obs[-1] * 60.0)
+            onehot = state.obs[-2 - expert_lib.N_PHASES : -2]
+            seen = (onehot.argmax(), state.obs[-2], state.obs[-1] * 60.0)
             a, es_next = ex.act(state, es)
             return (env.step(state, a), es_next), (seen, (es.phase, es.prim, es.timer))
 
@@ -182,6 +183,18 @@ def test_bc_state_oracle_phase_columns_follow_the_driving_expert():
     np.testing.assert_array_equal(prim, want_prim)
     np.testing.assert_allclose(timer, np.minimum(want_timer, 60), atol=1e-4)
     assert int(np.max(want_phase)) >= 1  # the machine moved on within 60 steps
+
+
+def test_cotrl_clipscore_slope_matches_scipy_linregress():
+    from scipy import stats
+
+    cs = _script("cotrl_clipscore")
+    y = np.random.default_rng(0).normal(size=60) * 0.15 + 0.002 * np.arange(60)
+    want = stats.linregress(np.arange(60), y)
+    b, half = cs.slope(list(y))
+    assert b == pytest.approx(want.slope, abs=1e-5)
+    assert half == pytest.approx(1.96 * want.stderr, abs=1e-5)
+    assert np.isnan(cs.slope([0.1, 0.2])).all()
 
 
 def test_bc_state_relative_features_pick_the_task_objects():

@@ -37,6 +37,8 @@ FINGER_REACH = 0.045
 """Distance from the grip centre to an open finger pad's centre."""
 ROUND, SQUARE, LONG = 0, 1, 2
 LINE_UP, STROKE = 2, 3
+N_PHASES = 8
+"""Phases of a pick-and-place primitive (a push has 5, padded to 8 with its last)."""
 """The push phases that move the hand at table height behind the object."""
 _SYM = {"cube": SQUARE, "brick": LONG, "spoon": LONG, "plate": SQUARE, "bowl": SQUARE}
 
@@ -240,7 +242,8 @@ class Expert:
             (xyz(hold, high), -1.0, rot_push, (g[2] > high - 0.03) | (t > 25)),
         ]
         n_phases = jnp.where(kind == bank_lib.PUSH, len(pu), len(pp))
-        pu = pu + [pu[-1]] * (len(pp) - len(pu))
+        assert len(pp) == N_PHASES, len(pp)
+        pu = pu + [pu[-1]] * (N_PHASES - len(pu))
         ph = jnp.minimum(es.phase, len(pp) - 1)
         sel = lambda i: jax.tree.map(
             lambda a, b: jnp.where(kind == bank_lib.PUSH, b, a), pp[i], pu[i]
