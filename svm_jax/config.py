@@ -62,6 +62,10 @@ class EnvConfig:
     chain_min: int = 5
     chain_max: int = 10
     """Atomic tasks per long-horizon chain."""
+    upright: bool = True
+    """The controller ignores the actions' roll and pitch: the hand points down and turns
+    about the vertical only, as the scripted expert always holds it (``tabletop.command``
+    says why); false executes the full 6-DoF delta pose."""
     ik_damping: float = 0.05
     """Damping lambda of the least-squares IK."""
     ik_iters: int = 2

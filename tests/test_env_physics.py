@@ -208,6 +208,49 @@ def test_controller_rotates_grip_frame_about_commanded_axis(state_env, env_fns, 
     assert np.linalg.norm(_site(state_env, s) - _site(state_env, reset_state)) < 5e-3
 
 
+def test_upright_command_drops_roll_and_pitch_and_six_dof_executes_them():
+    """``tabletop.command`` against scipy's rotation vectors: upright keeps a downward grip
+    axis exactly vertical and turns it about z by the yaw alone; six-DoF applies the whole
+    world-frame rotation vector; the position leash and workspace clip as documented."""
+    from scipy.spatial.transform import Rotation
+
+    r0 = np.diag([1.0, -1.0, -1.0])  # grip z axis pointing down, as the home pose's
+    a = jnp.array([1.0, -1.0, 0.5, 0.7, -0.4, 0.3, 1.0])
+    ee = np.array([0.5, 0.0, 0.3])
+    for upright in (True, False):
+        tpos, trot = tabletop.command(a, jnp.asarray(ee), jnp.asarray(r0), jnp.asarray(ee), upright)
+        turn = np.asarray(a[3:6]) * tabletop.MAX_DROT * ([0, 0, 1] if upright else [1, 1, 1])
+        want = Rotation.from_rotvec(turn).as_matrix() @ r0
+        np.testing.assert_allclose(np.asarray(trot), want, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(tpos), ee + np.asarray(a[:3]) * tabletop.MAX_DPOS)
+    tilt = np.degrees(np.arccos(-np.asarray(trot)[2, 2]))  # the six-DoF one, last in the loop
+    assert tilt == pytest.approx(np.degrees(0.1 * np.hypot(0.7, 0.4)), rel=1e-3)
+    # a target 1 m ahead is pulled onto the 5 cm leash; one past the workspace onto its edge
+    far = jnp.asarray(ee + 1.0)
+    tpos, _ = tabletop.command(a, far, jnp.asarray(r0), jnp.asarray(ee), True)
+    np.testing.assert_allclose(np.asarray(tpos), ee + tabletop.TARGET_LEASH, atol=1e-6)
+    edge = tabletop.HAND_HI.copy()
+    tpos, _ = tabletop.command(a, jnp.asarray(edge), jnp.asarray(r0), jnp.asarray(edge), True)
+    assert np.all(np.asarray(tpos) <= tabletop.HAND_HI + 1e-6)
+    assert float(tpos[0]) == pytest.approx(edge[0], abs=1e-6)  # +x pushed past the edge
+
+
+def test_default_controller_keeps_the_hand_upright_under_roll_and_pitch(
+    state_env, env_fns, reset_state
+):
+    """``EnvConfig.upright`` is on by default: 5 steps of full roll and pitch (0.1 rad each
+    in six-DoF control) leave the grip axis where it was."""
+    assert state_env.cfg.upright
+    _, step = env_fns
+    z0 = np.asarray(reset_state.pipeline_state.site_xmat[state_env.site]).reshape(3, 3)[:, 2]
+    s = _rollout(step, reset_state, jnp.array([0, 0, 0, 1.0, 1.0, 0, 1.0]), 5)
+    s = _rollout(step, s, jnp.zeros(7).at[6].set(1.0), 5)
+    z1 = np.asarray(s.pipeline_state.site_xmat[state_env.site]).reshape(3, 3)[:, 2]
+    assert np.degrees(np.arccos(np.clip(z0 @ z1, -1, 1))) < 0.5
+    np.testing.assert_array_equal(np.asarray(s.info["ep"].target_rot), np.asarray(
+        reset_state.info["ep"].target_rot))  # fmt: skip
+
+
 def test_gripper_command_opens_and_closes_fingers(state_env, env_fns, reset_state):
     """gripper +1 keeps the fingers open (width 0.08 m), -1 closes them (nothing held)."""
     _, step = env_fns

@@ -7,6 +7,8 @@ action) -> State`` applies a 7-D end-effector action:
     the hand's target moves by a[:3] * MAX_DPOS metres and rotates by
     a[3:6] * MAX_DROT radians (world-frame rotation vector) per control step;
     gripper -1 = closed, +1 = open (finger target 0.04 * (g + 1) / 2 m).
+    With ``EnvConfig.upright`` (the default) roll and pitch are not executed: the
+    hand stays pointing down and turns about the vertical only (``command``).
 
 The target pose is turned into joint targets by damped least-squares IK on
 the grip site's Jacobian (with a null-space pull to the home posture), clipped
@@ -107,6 +109,29 @@ def _rotvec_to_mat(v: jax.Array) -> jax.Array:
     k = v / th
     kx = jnp.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return jnp.eye(3) + jnp.sin(th) * kx + (1 - jnp.cos(th)) * kx @ kx
+
+
+def command(
+    a: jax.Array, target_pos: jax.Array, target_rot: jax.Array, ee: jax.Array, upright: bool
+) -> tuple[jax.Array, jax.Array]:
+    """The controller's next target pose (position [3], rotation [3, 3]) for a clipped
+    action a [7], the hand at ee [3]: the position on a TARGET_LEASH leash inside the
+    workspace, the rotation turned by the world-frame rotation vector a[3:6] * MAX_DROT,
+    its roll and pitch dropped when ``upright`` (a turn about world z keeps a vertical
+    grip axis vertical).
+
+    Why upright is the default: the scripted expert never tilts the hand (its roll and
+    pitch are 0 at every step), so a cloned policy's small roll and pitch errors had
+    nothing to correct them; they integrated into a tilt that no demonstration visits,
+    and an MLP fitted to 8 expert episodes reproduced 0 of them in closed loop, 5 of 8
+    with its roll and pitch not executed (BUILD_NOTES.md, ``experiments/bc_divergence.py``).
+    """
+    tpos = jnp.clip(target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
+    tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
+    turn = a[3:6] * MAX_DROT
+    if upright:
+        turn = turn * jnp.array([0.0, 0.0, 1.0], turn.dtype)
+    return tpos, _rotvec_to_mat(turn) @ target_rot
 
 
 def rot_error(r_target: jax.Array, r: jax.Array) -> jax.Array:
@@ -297,9 +322,7 @@ class TabletopEnv(Env):
         d = state.pipeline_state
         a = jnp.clip(action, -1.0, 1.0)
         ee = d.site_xpos[self.site]
-        tpos = jnp.clip(ep.target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
-        tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
-        trot = _rotvec_to_mat(a[3:6] * MAX_DROT) @ ep.target_rot
+        tpos, trot = command(a, ep.target_pos, ep.target_rot, ee, self.cfg.upright)
         q_cmd = self._ik(d, tpos, trot)
         finger = 0.04 * (a[6] + 1.0) / 2.0
         ctrl = jnp.concatenate([q_cmd, jnp.stack([finger, finger])]).astype(d.ctrl.dtype)
