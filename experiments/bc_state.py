@@ -2,7 +2,7 @@
 
     python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
         [--eval-episodes 32] [--steps 3000] [--commanded] [--phase] [--holdout 8]
-        [--features raw|relative] [--families F1,F2] [--replay] [--dart SIGMA]
+        [--features raw|relative] [--families F1,F2] [--replay] [--six-dof] [--dart SIGMA]
         [--cache FILE]
         [--out experiments/results]
 
@@ -44,6 +44,13 @@ episodes (the first ``--eval-episodes`` of them, repeated when there are fewer; 
 reset keys of ``generate``, so the worlds are exactly the demonstrated ones): closed-loop
 reproduction of what it was fitted on, against generalisation to new layouts. A
 ``--cache`` must then come from the same ``--batch``.
+
+``--six-dof`` turns ``env.upright`` off: the MLP's roll and pitch are executed, as in
+every table made before that option existed (session 10). The expert keeps the hand
+upright (its roll and pitch are 0 at every step), so its demonstrations never show a
+tilt corrected, and a cloned policy's small roll and pitch errors integrate into a tilt
+no demonstration visits (``experiments/bc_divergence.py`` traced the replays'
+divergence to it).
 
 ``--dart SIGMA`` generates the expert's episodes with N(0, SIGMA^2) noise on its
 executed motions while recording its own (clean) actions (DART, Laskey et al. 2017):
@@ -140,11 +147,10 @@ def episode_keys(episodes: int, batch: int) -> jax.Array:
     return jnp.concatenate([chunk_keys(i, batch) for i in range(-(-episodes // batch))])[:episodes]
 
 
-def generate(
-    env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int, noise: float = 0.0
-) -> dict:
+def generate(env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int, noise=0.0) -> dict:
     """Expert episodes in state mode: S [N, T, D], A [N, T, 7], V [N, T], success [N].
-    ``noise``: std of the executed actions' DART noise (``rollout.make_rollout``)."""
+    ``noise``: std of the executed actions' DART noise, a float or one per motion
+    component (``rollout.make_rollout``)."""
     act, carry0 = demos.expert_actor(env)
     run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=True, action_noise=noise))
     out: dict[str, list] = {"S": [], "A": [], "V": [], "success": []}
@@ -298,6 +304,10 @@ def main() -> None:
         default=0.0,
         help="std of noise on the expert's executed motions (labels stay clean)",
     )
+    ap.add_argument("--six-dof", action="store_true",
+                    help="env.upright off: roll and pitch executed (the world before it existed)")  # fmt: skip
+    ap.add_argument("--dart-dims", default="0,1,2,3,4,5",
+                    help="the motion components --dart noises (3, 4 = roll, pitch)")  # fmt: skip
     ap.add_argument("--replay", action="store_true", help="also roll out on the training episodes")
     ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
     ap.add_argument("--cache", default="", help="npz of generated episodes (read if present)")
@@ -306,7 +316,10 @@ def main() -> None:
     sizes = [int(s) for s in args.sizes.split(",")]
 
     cfg = dataclasses.replace(
-        config_lib.get_preset(args.preset).env, obs_mode="state", families=args.families
+        config_lib.get_preset(args.preset).env,
+        obs_mode="state",
+        families=args.families,
+        upright=not args.six_dof,
     )
     base = CommandedStateEnv if args.commanded else tabletop.TabletopEnv
     env_cls = type("StateEnv", (OraclePhase, base), {}) if args.phase else base
@@ -322,7 +335,12 @@ def main() -> None:
             raise SystemExit(f"bc_state: {cache} holds {data['S'].shape[-1]}-D states, this "
                              f"env's are {dim}-D (made with other --commanded / --phase?)")  # fmt: skip
     else:
-        data = generate(env, args.episodes, args.batch, steps, args.dart)
+        dims = sorted({int(i) for i in args.dart_dims.split(",")})
+        if not set(dims) <= set(range(6)):
+            raise SystemExit(f"bc_state: --dart-dims {args.dart_dims}: motion components are 0-5")
+        noise = np.zeros(6, np.float32)
+        noise[dims] = args.dart
+        data = generate(env, args.episodes, args.batch, steps, noise)
         if cache:
             np.savez(cache, **data)
     expert = ci95(data["success"])
@@ -397,7 +415,10 @@ def main() -> None:
     )
     variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
     variant += "replay_" if args.replay else ""
+    variant += "sixdof_" if args.six_dof else ""
     variant += f"dart{args.dart:g}_".replace(".", "p") if args.dart else ""
+    if args.dart and args.dart_dims != "0,1,2,3,4,5":
+        variant += "dims" + args.dart_dims.replace(",", "") + "_"
     stem = out / f"bc_state_{variant}{args.preset}"
     with open(f"{stem}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -408,11 +429,14 @@ def main() -> None:
             f"Behaviour cloning from perfect state{' + commanded pose' if args.commanded else ''}"
             f"{' + the expert phase (oracle)' if args.phase else ''}"
             f"{', task-relative features' if args.features == 'relative' else ''}"
-            f"{f', families {args.families}' if args.families else ''}, preset {args.preset}",
+            f"{f', families {args.families}' if args.families else ''}"
+            f"{', six-DoF control (env.upright off)' if args.six_dof else ''}, preset {args.preset}",
             args.preset,
         ),
         f"- expert: {args.episodes} seen-split episodes in state mode"
-        f"{f' with DART noise {args.dart:g} on its executed motions' if args.dart else ''}, success "
+        f"{f' with DART noise {args.dart:g} on its executed motions' if args.dart else ''}"
+        f"{f' (components {args.dart_dims})' if args.dart and args.dart_dims != '0,1,2,3,4,5' else ''}"
+        ", success "
         f"{100 * expert[0]:.1f} ± {100 * expert[1]:.1f} %; an MLP (3 x 256) per row, fitted by "
         f"MSE ({args.steps} Adam steps, batch 512) on the first N successful episodes",
         f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State
 
 from svm_jax.env.tabletop import TabletopEnv
@@ -26,7 +27,11 @@ class Trajectory(NamedTuple):
 
 
 def make_rollout(
-    env: TabletopEnv, act: ActFn, steps: int, record_obs: bool = True, action_noise: float = 0.0
+    env: TabletopEnv,
+    act: ActFn,
+    steps: int,
+    record_obs: bool = True,
+    action_noise: float | Sequence[float] = 0.0,
 ):
     """A jittable ``run(keys [B], carry0, variant=None) -> (final State, Trajectory)``.
 
@@ -34,6 +39,7 @@ def make_rollout(
     six motion components (the gripper command stays as given) and records the
     actor's own action: noise injection for imitation (DART, Laskey et al. 2017), so a
     feedback expert's labels include its corrections from states just off its path.
+    A sequence of 6 stds gives each motion component its own (0 leaves it clean).
 
     ``carry0`` is the actor's initial carry for one environment (broadcast over B);
     ``variant`` a ``tabletop.Variant`` (task bank and observation noise; None = the
@@ -41,6 +47,9 @@ def make_rollout(
     the same shapes. After an episode is done it keeps stepping, but ``valid`` is
     0 and metrics stop changing (success and completed subtasks never decrease).
     """
+
+    sigma = np.broadcast_to(np.asarray(action_noise, np.float32), (6,))
+    sigma = np.concatenate([sigma, np.zeros(1, np.float32)])  # the gripper: never noised
 
     def one(key: jax.Array, carry0: Any, variant: Any) -> tuple[State, Trajectory]:
         k_reset, k_act = jax.random.split(key)
@@ -50,9 +59,9 @@ def make_rollout(
             state, carry, alive = c
             action, carry = act(state, carry, k)
             executed = action
-            if action_noise > 0:
-                noise = action_noise * jax.random.normal(jax.random.fold_in(k, 1), action.shape)
-                executed = jnp.clip(action + noise.at[6:].set(0.0), -1.0, 1.0)
+            if sigma.any():
+                noise = sigma * jax.random.normal(jax.random.fold_in(k, 1), action.shape)
+                executed = jnp.clip(action + noise, -1.0, 1.0)
             nxt = env.step(state, executed)
             out = (state.obs if record_obs else None, action, nxt.reward, alive)
             frozen = jax.tree.map(
