@@ -122,9 +122,10 @@ def command(
 
     Why upright is the default: the scripted expert never tilts the hand (its roll and
     pitch are 0 at every step), so a cloned policy's small roll and pitch errors had
-    nothing to correct them; they integrated into a tilt that no demonstration visits,
-    and an MLP fitted to 8 expert episodes reproduced 0 of them in closed loop, 5 of 8
-    with its roll and pitch not executed (BUILD_NOTES.md, ``experiments/bc_divergence.py``).
+    nothing to correct them; they integrated into a tilt that no demonstration visits.
+    An MLP fitted to 32 expert episodes (state input) reproduced 0 of them in closed
+    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "The expert's hidden
+    state"; ``experiments/bc_divergence.py`` finds where the replays leave).
     """
     tpos = jnp.clip(target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
     tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
