@@ -75,7 +75,8 @@ def make(cfg, text, policy, summ, world, horizon, include_mean, lr, epochs):
         acts = out.actions.reshape(B * K, t, 7)
         emb = refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, acts, cfg)
         r = reward.clip_score(emb.reshape(B, K, -1), goal[:, None], c.clip_w)
-        symbols, _, _ = q.quantize_runs(jnp.clip(out.actions, -1, 1), None, c.quant_deadband)
+        executed = tabletop.executed(out.actions, cfg.env.upright)
+        symbols, _, _ = q.quantize_runs(executed, None, c.quant_deadband)
         return out, r, symbols
 
     tx = ppo.make_optimizer(dataclasses.replace(c, lr=lr))

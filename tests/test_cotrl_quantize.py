@@ -102,3 +102,17 @@ def test_quantize_is_jittable_and_vmappable_over_leading_axes():
             steps = q.names(per_step[i, j])
             merged = [x for k, x in enumerate(steps) if k == 0 or steps[k - 1] != x]
             assert q.names(s[i, j], m[i, j]) == merged
+
+
+def test_upright_control_quantizes_what_the_hand_executes():
+    """A candidate that rolls and pitches (the controller drops both when upright) reads
+    as turning in six-DoF control and as staying upright; its yaw turns either way, and
+    ``tabletop.executed`` clips like the env's step."""
+    from svm_jax.env import tabletop
+
+    acts = jnp.array([_a(rr=0.9, dx=0.3)] * 2 + [_a(rp=-1.5)] * 2 + [_a(ry=0.5)] * 2)
+    six = q.names(*q.quantize(tabletop.executed(acts, upright=False)))
+    up = q.names(*q.quantize(tabletop.executed(acts, upright=True)))
+    assert six == ["rotate-left", "rotate-right", "rotate-left"]
+    assert up == ["move-forward", "stay", "rotate-left"]
+    np.testing.assert_array_equal(tabletop.executed(acts, False), jnp.clip(acts, -1, 1))

@@ -19,6 +19,7 @@ from flax import nnx
 from svm_jax.config import Config
 from svm_jax.cotrl import beam, reward, summarizer
 from svm_jax.cotrl import quantize as q
+from svm_jax.env import tabletop
 from svm_jax.models.fusion import Gates
 
 
@@ -30,9 +31,11 @@ def summary_embedding(
     actions: jax.Array,
     cfg: Config,
 ) -> jax.Array:
-    """Candidates' actions [N, T, 7] -> phi(S) [N, d_proj] of their greedy summaries."""
+    """Candidates' actions [N, T, 7] -> phi(S) [N, d_proj] of their greedy summaries, of
+    what the controller executes (``tabletop.executed``: no roll or pitch when upright)."""
     c = cfg.cotrl
-    symbols, lengths, mask = q.quantize_runs(jnp.clip(actions, -1.0, 1.0), None, c.quant_deadband)
+    acts = tabletop.executed(actions, cfg.env.upright)
+    symbols, lengths, mask = q.quantize_runs(acts, None, c.quant_deadband)
     toks = summarizer.summarize(sum_graphdef, sum_params, symbols, lengths, mask, c.summary_len)
     ids, smask = reward.ensure_eos(*summarizer.summary_mask(toks))
     return reward.embed(phi_graphdef, phi_params, ids, smask)

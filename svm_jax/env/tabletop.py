@@ -111,6 +111,16 @@ def _rotvec_to_mat(v: jax.Array) -> jax.Array:
     return jnp.eye(3) + jnp.sin(th) * kx + (1 - jnp.cos(th)) * kx @ kx
 
 
+def executed(actions: jax.Array, upright: bool) -> jax.Array:
+    """What the controller executes of actions [..., 7]: clipped to [-1, 1], and with
+    roll and pitch zeroed when ``upright`` (``command``). CoT-RL quantizes this, so a
+    candidate's summary describes the motion the hand makes, not a dropped command."""
+    a = jnp.clip(actions, -1.0, 1.0)
+    if upright:
+        a = a * jnp.array([1, 1, 1, 0, 0, 1, 1], a.dtype)
+    return a
+
+
 def command(
     a: jax.Array, target_pos: jax.Array, target_rot: jax.Array, ee: jax.Array, upright: bool
 ) -> tuple[jax.Array, jax.Array]:
@@ -129,9 +139,7 @@ def command(
     """
     tpos = jnp.clip(target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
     tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
-    turn = a[3:6] * MAX_DROT
-    if upright:
-        turn = turn * jnp.array([0.0, 0.0, 1.0], turn.dtype)
+    turn = executed(a, upright)[3:6] * MAX_DROT
     return tpos, _rotvec_to_mat(turn) @ target_rot
 
 
