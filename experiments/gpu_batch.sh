@@ -9,6 +9,8 @@
 #   5: CoT-RL's CLIPScore rise (issue 4) from a carried pretrained run: also carry runs/tiny-cot-gpu
 #      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run);
 #      KEYS=32 for more evaluation keys (each seed's line gives the paired interval over them)
+#   6: behaviour cloning from perfect state at scale (issue 5): 512 expert episodes, MLPs on
+#      100 / 200 / 400 of them, upright control (the default), 64 new seen episodes each
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -52,4 +54,8 @@ if [ "$part" = 5 ]; then
   run 580 python3 experiments/cotrl_clipscore.py --run runs/tiny-cot-gpu --seeds 0,1,2 --steps ${STEPS:-60} \
     --eval-keys ${KEYS:-8} --set cotrl.num_envs=8 cotrl.beam_width=8 cotrl.beam_samples=8 \
     cotrl.advantage=group cotrl.lr=1e-4 ${EXTRA:-}
+fi
+if [ "$part" = 6 ]; then
+  run 580 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
+    --sizes 100,200,400 --holdout 30 --eval-episodes 64 --out "${OUT:-experiments/results}"
 fi
