@@ -265,15 +265,16 @@ def test_gripper_command_opens_and_closes_fingers(state_env, env_fns, reset_stat
 
 
 def test_joint_targets_stay_within_joint_limits(state_env, env_fns, reset_state):
-    """Saturating roll (drives joint 2 to its limit) then random actions beyond [-1, 1]:
-    every arm joint target lies within the model's joint range and the joints follow
-    within 0.02 rad of it."""
+    """Saturating yaw (4 rad in 40 steps drives the wrist, joint 7, to its limit; roll,
+    which drove joint 2 there, is dropped by the default upright control) then random
+    actions beyond [-1, 1]: every arm joint target lies within the model's joint range
+    and the joints follow within 0.02 rad of it."""
     _, step = env_fns
     m = scene.build_model(state_env.cfg, "seen")
     hinge = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE]
     lo, hi = m.jnt_range[hinge, 0], m.jnt_range[hinge, 1]
     rng = np.random.default_rng(0)
-    actions = [jnp.array([0, 0, 0, 1.0, 0, 0, 1.0])] * 40
+    actions = [jnp.array([0, 0, 0, 0, 0, 1.0, 1.0])] * 40
     actions += [jnp.asarray(rng.uniform(-1.5, 1.5, 7), jnp.float32) for _ in range(15)]
     s, cmds, qs = reset_state, [], []
     for a in actions:
@@ -283,7 +284,8 @@ def test_joint_targets_stay_within_joint_limits(state_env, env_fns, reset_state)
     cmds, qs = np.array(cmds), np.array(qs)
     assert np.all(cmds >= lo - 1e-6) and np.all(cmds <= hi + 1e-6)
     assert np.all(qs >= lo - 0.02) and np.all(qs <= hi + 0.02)
-    assert np.isclose(cmds[:, 1].max(), hi[1], atol=1e-5)  # the limit was reached
+    # the limit was reached (+yaw about world z turns the downward-pointing wrist negative)
+    assert np.isclose(cmds[:, 6].min(), lo[6], atol=1e-5)
 
 
 def test_reset_is_jittable_and_deterministic_per_key(state_env, env_fns):
