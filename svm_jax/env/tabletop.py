@@ -134,8 +134,8 @@ def command(
     pitch are 0 at every step), so a cloned policy's small roll and pitch errors had
     nothing to correct them; they integrated into a tilt that no demonstration visits.
     An MLP fitted to 32 expert episodes (state input) reproduced 0 of them in closed
-    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "The expert's hidden
-    state"; ``experiments/bc_divergence.py`` finds where the replays leave).
+    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "The tilt";
+    ``experiments/bc_divergence.py`` finds where the replays leave).
     """
     tpos = jnp.clip(target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
     tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
