@@ -32,6 +32,21 @@ def _manager(path: Path) -> ocp.CheckpointManager:
     return ocp.CheckpointManager(path.absolute(), options=opts)
 
 
+_LEAF = "value"
+"""An item that is a single array (a step counter) is stored as {_LEAF: array}: orbax's
+StandardSave takes pytrees only ("does not support single arrays or scalars")."""
+
+
+def _wrap(item: Any) -> Any:
+    return {_LEAF: item} if jax.tree_util.treedef_is_leaf(jax.tree.structure(item)) else item
+
+
+def _unwrap(restored: Any, target: Any) -> Any:
+    return (
+        restored[_LEAF] if jax.tree_util.treedef_is_leaf(jax.tree.structure(target)) else restored
+    )
+
+
 class PhaseCheckpoints:
     """``save(step, tree, meta, score=None)``; ``restore(target, which) -> (tree, meta)``."""
 
@@ -56,6 +71,7 @@ class PhaseCheckpoints:
         """
         # jax arrays stay sharded (orbax writes each process's shards); the rest is host data
         tree = jax.tree.map(lambda x: x if isinstance(x, jax.Array) else np.asarray(x), tree)
+        tree = {k: _wrap(v) for k, v in tree.items()}
         args = lambda m: ocp.args.Composite(
             meta=ocp.args.JsonSave(m), **{k: ocp.args.StandardSave(v) for k, v in tree.items()}
         )
@@ -81,7 +97,7 @@ class PhaseCheckpoints:
         if step is None:
             raise CheckpointError(f"no {which} checkpoint under {self.root}")
         items = {
-            k: ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, v))
+            k: ocp.args.StandardRestore(jax.tree.map(ocp.utils.to_shape_dtype_struct, _wrap(v)))
             for k, v in target.items()
         }
         try:
@@ -90,4 +106,4 @@ class PhaseCheckpoints:
             raise CheckpointError(
                 f"checkpoint {self.root / which / str(step)} does not match the config's model: {e}"
             ) from e
-        return {k: out[k] for k in target}, out.meta
+        return {k: _unwrap(out[k], target[k]) for k in target}, out.meta
