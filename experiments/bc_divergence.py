@@ -1,7 +1,7 @@
 """Where does a cloned policy's replay of its own demonstration leave it?
 
     python experiments/bc_divergence.py [--preset tiny] [--episodes 64] [--n 8]
-        [--commanded] [--phase] [--steps 3000] [--cache FILE] [--out experiments/results]
+        [--commanded] [--steps 3000] [--cache FILE] [--out experiments/results]
 
 ``bc_state.py --replay`` found that an MLP fitted to N expert episodes (state input,
 train MSE 0.0002-0.002) reproduces almost none of those same episodes in closed loop.
@@ -42,9 +42,9 @@ import provenance  # noqa: E402
 from bc_state import (  # noqa: E402
     CommandedStateEnv,
     OraclePhase,
+    cached_episodes,
     episode_keys,
     fit,
-    generate,
     mlp_action,
     relative_features,
 )
@@ -57,7 +57,7 @@ from svm_jax.env import tabletop  # noqa: E402
 TOL = 0.01
 """Metres: a replayed hand or object this far from its recorded position has left."""
 EXECUTE_ALL = np.ones(7, np.float32)
-HOLD_TILT = np.array([1, 1, 1, 0, 0, 1, 1], np.float32)
+HOLD_TILT = tabletop.UPRIGHT
 """The MLP's roll and pitch not executed: in this script's six-DoF world
 (``env.upright`` off) the same control as the default upright world."""
 TILT_DEG = 5.0
@@ -131,18 +131,7 @@ def main() -> None:
     base = CommandedStateEnv if args.commanded else tabletop.TabletopEnv
     env = type("StateEnv", (OraclePhase, base), {})(cfg, "seen", seed=0)
     steps = env.cfg.episode_steps
-    cache = Path(args.cache) if args.cache else None
-    if cache and cache.exists():
-        with np.load(cache) as z:
-            data = {k: z[k] for k in z.files}
-        dim = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
-        if data["S"].shape[-1] != dim:
-            raise SystemExit(f"bc_divergence: {cache} holds {data['S'].shape[-1]}-D states, "
-                             f"this env's are {dim}-D (made with other --commanded?)")  # fmt: skip
-    else:
-        data = generate(env, args.episodes, args.batch, steps)
-        if cache:
-            np.savez(cache, **data)
+    data = cached_episodes(env, args.cache, args.episodes, args.batch, steps)
 
     k = len(env.catalogue)
     feats = functools.partial(relative_features, k=k)

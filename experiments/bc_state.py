@@ -164,6 +164,25 @@ def generate(env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int, n
     return {k: np.concatenate(v)[:episodes] for k, v in out.items()}
 
 
+def cached_episodes(env, cache: str, episodes: int, batch: int, steps: int, noise=0.0) -> dict:
+    """``generate``'s episodes, read from the npz ``cache`` when it exists (its states must
+    have this env's width) and written there after generating otherwise."""
+    path = Path(cache) if cache else None
+    if path and path.exists():
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        print(f"expert episodes from {path}", flush=True)
+        dim = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
+        if data["S"].shape[-1] != dim:
+            raise SystemExit(f"{path} holds {data['S'].shape[-1]}-D states, this env's are "
+                             f"{dim}-D (made with other --commanded / --phase?)")  # fmt: skip
+        return data
+    data = generate(env, episodes, batch, steps, noise)
+    if path:
+        np.savez(path, **data)
+    return data
+
+
 def mlp_init(key: jax.Array, sizes: list[int]) -> list[tuple[jax.Array, jax.Array]]:
     keys = jax.random.split(key, len(sizes) - 1)
     return [
@@ -325,24 +344,12 @@ def main() -> None:
     env_cls = type("StateEnv", (OraclePhase, base), {}) if args.phase else base
     env = env_cls(cfg, "seen", seed=0)
     steps = env.cfg.episode_steps
-    cache = Path(args.cache) if args.cache else None
-    if cache and cache.exists():
-        with np.load(cache) as z:
-            data = {k: z[k] for k in z.files}
-        print(f"expert episodes from {cache}", flush=True)
-        dim = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
-        if data["S"].shape[-1] != dim:
-            raise SystemExit(f"bc_state: {cache} holds {data['S'].shape[-1]}-D states, this "
-                             f"env's are {dim}-D (made with other --commanded / --phase?)")  # fmt: skip
-    else:
-        dims = sorted({int(i) for i in args.dart_dims.split(",")})
-        if not set(dims) <= set(range(6)):
-            raise SystemExit(f"bc_state: --dart-dims {args.dart_dims}: motion components are 0-5")
-        noise = np.zeros(6, np.float32)
-        noise[dims] = args.dart
-        data = generate(env, args.episodes, args.batch, steps, noise)
-        if cache:
-            np.savez(cache, **data)
+    dims = sorted({int(i) for i in args.dart_dims.split(",")})
+    if not set(dims) <= set(range(6)):
+        raise SystemExit(f"bc_state: --dart-dims {args.dart_dims}: motion components are 0-5")
+    noise = np.zeros(6, np.float32)
+    noise[dims] = args.dart
+    data = cached_episodes(env, args.cache, args.episodes, args.batch, steps, noise)
     expert = ci95(data["success"])
     n_ok = int(data["success"].sum()) - args.holdout
     if dropped := [n for n in sizes if n > n_ok]:

@@ -111,13 +111,17 @@ def _rotvec_to_mat(v: jax.Array) -> jax.Array:
     return jnp.eye(3) + jnp.sin(th) * kx + (1 - jnp.cos(th)) * kx @ kx
 
 
+UPRIGHT = np.array([1, 1, 1, 0, 0, 1, 1], np.float32)
+"""The action components upright control executes (roll and pitch dropped)."""
+
+
 def executed(actions: jax.Array, upright: bool) -> jax.Array:
     """What the controller executes of actions [..., 7]: clipped to [-1, 1], and with
     roll and pitch zeroed when ``upright`` (``command``). CoT-RL quantizes this, so a
     candidate's summary describes the motion the hand makes, not a dropped command."""
     a = jnp.clip(actions, -1.0, 1.0)
     if upright:
-        a = a * jnp.array([1, 1, 1, 0, 0, 1, 1], a.dtype)
+        a = a * jnp.asarray(UPRIGHT, a.dtype)
     return a
 
 
