@@ -3,7 +3,7 @@
     python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
         [--eval-episodes 32] [--steps 3000] [--commanded] [--phase] [--holdout 8]
         [--features raw|relative] [--families F1,F2] [--replay] [--six-dof] [--dart SIGMA]
-        [--cache FILE]
+        [--chunk H] [--ensemble M] [--cache FILE]
         [--out experiments/results]
 
 The learnability ceiling of the tabletop for behaviour cloning, without perception:
@@ -56,6 +56,14 @@ divergence to it).
 executed motions while recording its own (clean) actions (DART, Laskey et al. 2017):
 the labels then include the expert's corrections from states off its nominal path,
 which a cloned policy visits once its own errors compound.
+
+``--chunk H`` fits the MLP to the next H expert actions from each state (action
+chunking, Zhao et al. 2023, ACT) and runs it with temporal ensembling: every step
+predicts a chunk and executes the weighted mean of the last H chunks' predictions for
+that step (``--ensemble M``, the weight exp(M i) of a chunk i steps older; -1 executes
+each chunk open loop instead). A chunk holds the expert's waits (a grasp closes for 8
+steps, a release opens for 6) and commits the hand to a motion, where a one-step policy
+must read both from a state that does not show them and its errors compound every step.
 
 ``--families`` restricts the seen split to some task families (``env.families``),
 which narrows the task distribution the MLP must generalise over.
@@ -220,6 +228,41 @@ def holdout_pairs(data: dict, holdout: int) -> tuple[np.ndarray, np.ndarray]:
     return data["S"][eps][keep], data["A"][eps][keep]
 
 
+def chunk_actions(actions: np.ndarray, valid: np.ndarray, h: int) -> np.ndarray:
+    """Action chunks [N, T, h * 7]: at step t the actions of steps t .. t + h - 1, each
+    step past the episode's last valid one taking that step's action (the expert's
+    last). h = 1 gives the actions themselves."""
+    n, t, a = actions.shape
+    last = np.maximum((valid > 0).sum(1) - 1, 0)  # [N]
+    idx = np.minimum(np.arange(t)[None, :, None] + np.arange(h), last[:, None, None])
+    out = np.take_along_axis(actions, idx.reshape(n, t * h)[..., None], 1)
+    return out.reshape(n, t, h * a)
+
+
+def chunk_actor(params: dict, obs: jax.Array, carry: tuple, ensemble: float) -> tuple:
+    """One control step of a chunked MLP (its outputs [h * 7] the actions of the next h
+    steps). ``carry`` = (acc [h, 7], weights [h], t). ``ensemble`` < 0: each chunk runs
+    open loop, a new one every h steps. Otherwise temporal ensembling (ACT, Zhao et al.
+    2023): every step predicts a chunk, and the action is the weighted mean of the
+    predictions for this step of the last h chunks, a chunk made i steps before the
+    newest weighing exp(ensemble * i) (older first, as ACT's exp(-m i) with i from the
+    oldest). Returns (action [7], carry)."""
+    acc, w, t = carry
+    h = acc.shape[0]
+    chunk = mlp_action(params, obs).reshape(h, -1)
+    if ensemble < 0:
+        acc = jnp.where(t % h == 0, chunk, acc)
+        return acc[t % h], (acc, w, t + 1)
+    grow = jnp.exp(jnp.asarray(ensemble, acc.dtype))
+    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * grow + chunk
+    w = jnp.concatenate([w[1:], jnp.zeros_like(w[:1])]) * grow + 1.0
+    return acc[0] / w[0], (acc, w, t + 1)
+
+
+def chunk_carry(h: int) -> tuple:
+    return jnp.zeros((h, 7)), jnp.zeros(h), jnp.zeros((), jnp.int32)
+
+
 def relative_features(s, k: int):
     """The task-relative features of state vectors s [..., D] (layout of
     ``TabletopEnv._state_vector`` for a catalogue of k objects, the ``--commanded``
@@ -328,11 +371,17 @@ def main() -> None:
     ap.add_argument("--dart-dims", default="0,1,2,3,4,5",
                     help="the motion components --dart noises (3, 4 = roll, pitch)")  # fmt: skip
     ap.add_argument("--replay", action="store_true", help="also roll out on the training episodes")
+    ap.add_argument("--chunk", type=int, default=1,
+                    help="actions per prediction: the MLP fits the next H expert actions")  # fmt: skip
+    ap.add_argument("--ensemble", type=float, default=0.1,
+                    help="temporal-ensembling weight m of chunks (ACT); -1 runs each chunk open loop")  # fmt: skip
     ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
     ap.add_argument("--cache", default="", help="npz of generated episodes (read if present)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
+    if args.chunk < 1 or (args.chunk > 1 and args.dagger):
+        raise SystemExit("bc_state: --chunk must be >= 1, and 1 with --dagger (one label a state)")
 
     cfg = dataclasses.replace(
         config_lib.get_preset(args.preset).env,
@@ -350,6 +399,7 @@ def main() -> None:
     noise = np.zeros(6, np.float32)
     noise[dims] = args.dart
     data = cached_episodes(env, args.cache, args.episodes, args.batch, steps, noise)
+    chunked = dict(data, A=chunk_actions(data["A"], data["V"], args.chunk))
     expert = ci95(data["success"])
     n_ok = int(data["success"].sum()) - args.holdout
     if dropped := [n for n in sizes if n > n_ok]:
@@ -362,13 +412,15 @@ def main() -> None:
 
     def act(state, carry, key):
         del key
-        return mlp_action(carry, feats(state.obs)), carry
+        params, chunks = carry
+        a, chunks = chunk_actor(params, feats(state.obs), chunks, args.ensemble)
+        return a, (params, chunks)
 
     run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=False))
     keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), args.eval_episodes)
     rows = []
 
-    xh, yh = holdout_pairs(data, args.holdout)
+    xh, yh = holdout_pairs(chunked, args.holdout)
     xh = feats(xh)
 
     all_keys = episode_keys(len(data["success"]), args.batch)
@@ -378,20 +430,21 @@ def main() -> None:
         initial states (keys cycled to E so the compiled rollout is shared)."""
         ok = np.flatnonzero(data["success"] > 0)
         train = ok[: max(len(ok) - args.holdout, 0)][:n][: args.eval_episodes]
-        final, _ = run(all_keys[np.resize(train, args.eval_episodes)], params)
+        final, _ = run(
+            all_keys[np.resize(train, args.eval_episodes)], (params, chunk_carry(args.chunk))
+        )
         return ci95(np.asarray(final.metrics["success"])[: len(train)])
 
     def evaluate(params, mse, pairs, label, n=0):
         t0 = time.time()
-        final, _ = run(keys, params)
+        final, _ = run(keys, (params, chunk_carry(args.chunk)))
         m = {k: np.asarray(v) for k, v in final.metrics.items()}
         s, e = ci95(m["success"]), ci95(m["spatial_error_cm"])
         r = replay(params, n) if args.replay and n else (math.nan, math.nan)
-        held = (
-            float(np.mean((np.asarray(mlp_action(params, xh)) - yh) ** 2)) if len(xh) else math.nan
-        )
+        err = (np.asarray(mlp_action(params, xh)) - yh) ** 2 if len(xh) else np.full((1, 7), np.nan)
+        held, held_chunk = float(np.mean(err[:, :7])), float(np.mean(err))
         rows.append({"demos": label, "pairs": pairs, "train_mse": round(mse, 4),
-                     "heldout_mse": round(held, 4),
+                     "heldout_mse": round(held, 4), "heldout_chunk_mse": round(held_chunk, 4),
                      "success": round(100 * s[0], 1), "success_ci": round(100 * s[1], 1),
                      "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
                      "replay_success": round(100 * r[0], 1), "replay_success_ci": round(100 * r[1], 1),
@@ -399,7 +452,7 @@ def main() -> None:
         print(rows[-1], flush=True)
 
     for n in sizes:
-        x, y = demo_pairs(data, n, args.holdout)
+        x, y = demo_pairs(chunked, n, args.holdout)
         evaluate(*fit(feats(x), y, args.steps, seed=0), str(n), n)
     if args.dagger:
         dagger = make_dagger_rollout(env, steps, feats)
@@ -423,6 +476,10 @@ def main() -> None:
     variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
     variant += "replay_" if args.replay else ""
     variant += "sixdof_" if args.six_dof else ""
+    if args.chunk > 1:
+        variant += f"chunk{args.chunk}_" + (
+            "open_" if args.ensemble < 0 else f"m{args.ensemble:g}_".replace(".", "p")
+        )
     variant += f"dart{args.dart:g}_".replace(".", "p") if args.dart else ""
     if args.dart and args.dart_dims != "0,1,2,3,4,5":
         variant += "dims" + args.dart_dims.replace(",", "") + "_"
@@ -446,6 +503,21 @@ def main() -> None:
         ", success "
         f"{100 * expert[0]:.1f} ± {100 * expert[1]:.1f} %; an MLP (3 x 256) per row, fitted by "
         f"MSE ({args.steps} Adam steps, batch 512) on the first N successful episodes",
+        *(
+            [
+                f"- action chunks: each MLP predicts the next {args.chunk} expert actions; "
+                + (
+                    f"each chunk runs open loop, a new one every {args.chunk} steps"
+                    if args.ensemble < 0
+                    else f"temporal ensembling of the last {args.chunk} chunks (weight exp("
+                    f"{args.ensemble:g} i), i steps older)"
+                )
+                + "; train MSE is over the whole chunk, held-out MSE over its first action "
+                "(the chunk's own in the CSV)"
+            ]
+            if args.chunk > 1
+            else []
+        ),
         f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "
         "every row, mean actions; cells are mean ± 95 % (1.96 standard errors over episodes)",
         f"- held-out MSE: on the {args.holdout} successful episodes after all training sets "

@@ -10,7 +10,8 @@
 #      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run);
 #      KEYS=32 for more evaluation keys (each seed's line gives the paired interval over them)
 #   6: behaviour cloning from perfect state at scale (issue 5): 512 expert episodes, MLPs on
-#      100 / 200 / 400 of them, upright control (the default), 64 new seen episodes each
+#      100 / 200 / 400 of them, upright control (the default), 64 new seen episodes each;
+#      one-step MLPs, then MLPs on 16-action chunks (--chunk 16)
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -56,6 +57,11 @@ if [ "$part" = 5 ]; then
     cotrl.advantage=group cotrl.lr=1e-4 ${EXTRA:-}
 fi
 if [ "$part" = 6 ]; then
-  run 580 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
-    --sizes 100,200,400 --holdout 30 --eval-episodes 64 --out "${OUT:-experiments/results}"
+  # one set of 512 episodes (cached on the device for the second run), one-step MLPs and
+  # MLPs on 16-action chunks with temporal ensembling
+  run 330 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
+    --sizes 100,200,400 --holdout 30 --eval-episodes 64 --cache /tmp/bc512.npz --out "${OUT:-experiments/results}"
+  run 250 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
+    --sizes 100,200,400 --holdout 30 --eval-episodes 64 --cache /tmp/bc512.npz --chunk 16 \
+    --out "${OUT:-experiments/results}"
 fi
