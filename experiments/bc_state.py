@@ -93,6 +93,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 import provenance  # noqa: E402
 
+from svm_jax import agent  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
@@ -241,25 +242,14 @@ def chunk_actions(actions: np.ndarray, valid: np.ndarray, h: int) -> np.ndarray:
 
 def chunk_actor(params: dict, obs: jax.Array, carry: tuple, ensemble: float) -> tuple:
     """One control step of a chunked MLP (its outputs [h * 7] the actions of the next h
-    steps). ``carry`` = (acc [h, 7], weights [h], t). ``ensemble`` < 0: each chunk runs
-    open loop, a new one every h steps. Otherwise temporal ensembling (ACT, Zhao et al.
-    2023): every step predicts a chunk, and the action is the weighted mean of the
-    predictions for this step of the last h chunks, a chunk made i steps before the
-    newest weighing exp(ensemble * i) (older first, as ACT's exp(-m i) with i from the
-    oldest). Returns (action [7], carry)."""
-    acc, w, t = carry
-    h = acc.shape[0]
-    chunk = mlp_action(params, obs).reshape(h, -1)
-    if ensemble < 0:
-        acc = jnp.where(t % h == 0, chunk, acc)
-        return acc[t % h], (acc, w, t + 1)
-    grow = jnp.exp(jnp.asarray(ensemble, acc.dtype))
-    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * grow + chunk
-    w = jnp.concatenate([w[1:], jnp.zeros_like(w[:1])]) * grow + 1.0
-    return acc[0] / w[0], (acc, w, t + 1)
+    steps), executed by ``agent.ensemble_step`` (temporal ensembling with weight
+    ``ensemble``; < 0 open loop). ``carry`` = ``chunk_carry(h)``. Returns (action, carry)."""
+    h = carry[0].shape[0]
+    return agent.ensemble_step(mlp_action(params, obs).reshape(h, -1), carry, ensemble)
 
 
 def chunk_carry(h: int) -> tuple:
+    """``chunk_actor``'s first carry (for h = 1 too: one code path for every --chunk)."""
     return jnp.zeros((h, 7)), jnp.zeros(h), jnp.zeros((), jnp.int32)
 
 

@@ -12,6 +12,11 @@
 #   6: behaviour cloning from perfect state at scale (issue 5): 512 expert episodes, MLPs on
 #      100 / 200 / 400 of them, upright control (the default), 64 new seen episodes each;
 #      one-step MLPs, then MLPs on 16-action chunks (--chunk 16)
+#   7: the tiny VLA trained at GPU scale (issue 5): 256 demonstrations, 3000 BC steps of 32
+#      whole episodes, no CoT-RL, 64 seen evaluation episodes; CHUNK=16 (default) or 1 for
+#      model.action_chunk. The run directory (runs/gpu7-c$CHUNK, ignored) stays on the warm
+#      machine: a call cut off by the limit, repeated at once, resumes it; the second CHUNK
+#      reuses the first one's demonstrations. Its eval table and summaries go to $OUT
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -64,4 +69,15 @@ if [ "$part" = 6 ]; then
   run 250 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
     --sizes 100,200,400 --holdout 30 --eval-episodes 64 --cache /tmp/bc512.npz --chunk 16 \
     --out "${OUT:-experiments/results}"
+fi
+if [ "$part" = 7 ]; then
+  c=${CHUNK:-16}; r=runs/gpu7-c$c; other=$(ls -d runs/gpu7-c*/demos 2>/dev/null | head -1)
+  if [ -f $r/config.json ]; then args="--resume $r"; else
+    args="--run $r --train.demo_episodes 256 --train.demo_batch 128 --train.bc_steps 3000 \
+      --train.bc_batch 32 --train.bc_window 0 --train.ckpt_every 500 --train.log_every 100 \
+      --train.cotrl_steps 0 --train.eval_episodes 64 --train.eval_batch 64 --model.action_chunk $c"
+    [ -n "$other" ] && args="$args --demos $(dirname $other)/demos"
+  fi
+  run 570 python3 -m svm_jax.train $args
+  mkdir -p "$OUT/$r" && cp -r $r/phases $r/config.json $r/metrics.jsonl $r/eval.* "$OUT/$r/" 2>/dev/null
 fi

@@ -65,34 +65,69 @@ def policy_actor(
     """The policy in its recurrent mode (Mamba state / KV cache carried, O(1) per step).
 
     Deterministic actors take the Gaussian mean; ``stochastic`` samples N(mean, std).
-    The carry is ((params, table, gates), decoder carry [1, ...], previous action [7]):
+    With ``model.action_chunk`` H > 1 the mean is the temporal ensemble of the last H
+    chunks' predictions for the step (``ensemble_step``).
+    The carry is ((params, table, gates), decoder carry [1, ...], previous action [7],
+    the ensemble's buffers (``ensemble_carry``; empty when H = 1)):
     parameters and the instruction table are inputs of the compiled rollout, not
     constants, and the act function is one per (graphdef, stochastic), so another
     checkpoint (a pooled seed) or another bank's table reuses the compiled program.
     """
     gates = Gates.make() if gates is None else gates
+    policy = nnx.merge(graphdef, params)
     carry0 = (
         (params, table, gates),
-        nnx.merge(graphdef, params).init_carry(1),
+        policy.init_carry(1),
         jnp.zeros((7,), jnp.float32),
+        ensemble_carry(policy.heads.horizon, policy.heads.action_dim),
     )
     return _policy_act(graphdef, stochastic), carry0
+
+
+def ensemble_carry(h: int, action_dim: int = 7) -> tuple:
+    """``ensemble_step``'s initial buffers: (sums [h, A], weights [h], step []); () for h = 1."""
+    if h == 1:
+        return ()
+    return jnp.zeros((h, action_dim)), jnp.zeros(h), jnp.zeros((), jnp.int32)
+
+
+def ensemble_step(pred: jax.Array, carry: tuple, m: float) -> tuple[jax.Array, tuple]:
+    """Execute action chunks: pred [h, A] is this step's prediction of the next h actions.
+
+    m >= 0: temporal ensembling (ACT, Zhao et al. 2023): the action is the weighted mean
+    of the predictions for this step made by the last h steps, one made i steps before
+    the newest weighing exp(m i) (older first, as ACT's exp(-m i) counted from the
+    oldest). m < 0: each chunk runs open loop, a new one every h steps. Returns
+    (action [A], carry); ``ensemble_carry`` gives the first carry.
+    """
+    acc, w, t = carry
+    h = acc.shape[0]
+    if m < 0:
+        acc = jnp.where(t % h == 0, pred, acc)
+        return acc[t % h], (acc, w, t + 1)
+    grow = jnp.exp(jnp.asarray(m, acc.dtype))
+    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * grow + pred
+    w = jnp.concatenate([w[1:], jnp.zeros_like(w[:1])]) * grow + 1.0
+    return acc[0] / w[0], (acc, w, t + 1)
 
 
 @functools.cache
 def _policy_act(graphdef: nnx.GraphDef, stochastic: bool) -> rollout.ActFn:
     def act(state, carry, key):
-        (params, table, gates), dec, prev = carry
+        (params, table, gates), dec, prev, ens = carry
         policy = nnx.merge(graphdef, params)
         i = state.info["ep"].index
         obs = jax.tree.map(lambda a: a[None], beam.policy_obs(state.obs))
         x = policy.encode(obs, table.tokens[i][None], table.mask[i][None], gates, prev[None])
         dec, out = policy.step(dec, x)
         a = out.mean[0]
+        if out.chunk is not None:
+            pred = jnp.concatenate([out.mean, out.chunk[0]], axis=0)  # [H, 7]
+            a, ens = ensemble_step(pred, ens, policy.heads.ensemble)
         if stochastic:
             a = a + jnp.exp(out.log_std[0]) * jax.random.normal(key, a.shape, a.dtype)
         a = jnp.clip(a, -1.0, 1.0)
-        return a, ((params, table, gates), dec, a)
+        return a, ((params, table, gates), dec, a, ens)
 
     return act
 

@@ -156,6 +156,17 @@ class ModelConfig:
     """Transformer KV-cache length S; beyond it attention is a sliding window of S steps."""
     action_dim: int = 7
     """Delta end-effector pose (6) + gripper (1)."""
+    action_chunk: int = 1
+    """H: actions each step predicts, a_t .. a_{t+H-1} (action chunking, ACT: Zhao et al.
+    2023); 1 = one action a step, as in the paper. The Gaussian head (what beam search
+    samples and PPO scores) stays on a_t; a second linear head predicts the H - 1 after
+    it, fitted by the same MSE in pretraining, and closed-loop control executes the
+    temporal ensemble of the last H predictions of each step (``chunk_ensemble``). A state
+    MLP fitted on 32 demonstrations replays 84 % of them with H = 16 against 34 % with
+    H = 1 (``experiments/bc_state.py --chunk``, BUILD_NOTES)."""
+    chunk_ensemble: float = 0.1
+    """m of the temporal ensemble: a prediction made i steps earlier weighs exp(m i)
+    (older first, as ACT); -1 runs each chunk open loop, a new one every H steps."""
     # --- RGB: ViT
     vit_patch: int = 8
     """Patch size (paper: 16 at 224x224 -> 14x14 = 196 patches)."""
@@ -531,6 +542,7 @@ def check(cfg: Config) -> None:
         )
     positive = [
         "env.image_size", "env.episode_steps", "model.d_model", "model.decoder_layers",
+        "model.action_chunk",
         "cotrl.beam_width", "cotrl.beam_horizon", "cotrl.num_envs", "train.demo_episodes",
         "train.demo_batch", "train.bc_batch", "train.eval_episodes", "train.eval_batch",
         "train.ckpt_every", "train.log_every",

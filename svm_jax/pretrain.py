@@ -74,7 +74,24 @@ def bc_loss(
     nll = -jnp.sum(v * gaussian_log_prob(jax.lax.stop_gradient(out.mean), out.log_std, a))
     nll = nll / (n * a.shape[-1])
     loss = mse + nll_weight * nll
-    return loss, {"loss": loss, "mse": mse, "nll": nll}
+    metrics = {"mse": mse, "nll": nll}
+    if out.chunk is not None:  # model.action_chunk: the next H - 1 actions, inside the window
+        target, mask = chunk_targets(a, v, out.chunk.shape[-2])
+        m = jnp.maximum(mask.sum(), 1.0)
+        chunk_mse = jnp.sum(mask[..., None] * (out.chunk - target) ** 2) / (m * a.shape[-1])
+        loss = loss + chunk_mse
+        metrics["chunk_mse"] = chunk_mse
+    return loss, {"loss": loss, **metrics}
+
+
+def chunk_targets(actions: jax.Array, valid: jax.Array, h: int) -> tuple[jax.Array, jax.Array]:
+    """The actions of steps t + 1 .. t + h of each window step t: targets [B, T, h, A]
+    and their mask [B, T, h] (1 where step t + j is valid and inside the window)."""
+    t = actions.shape[1]
+    pad_a = jnp.concatenate([actions, jnp.zeros_like(actions[:, :h])], axis=1)
+    pad_v = jnp.concatenate([valid, jnp.zeros_like(valid[:, :h])], axis=1)
+    idx = jnp.arange(t)[:, None] + jnp.arange(1, h + 1)  # [T, h]
+    return pad_a[:, idx], pad_v[:, idx]
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:

@@ -150,8 +150,8 @@ def test_bc_state_fits_and_refuses_too_few_successful_episodes():
 
 def test_bc_state_action_chunks_and_their_execution():
     """``--chunk``: the targets are the next H actions (the last valid one repeated past
-    the episode's end); open loop replays a chunk, ensembling averages the chunks that
-    cover a step with older ones weighing more."""
+    the episode's end), and the MLP's chunk is executed by ``agent.ensemble_step``
+    (tests/test_agent.py checks both of its modes)."""
     import jax.numpy as jnp
 
     bc = _script("bc_state")
@@ -163,22 +163,15 @@ def test_bc_state_action_chunks_and_their_execution():
     np.testing.assert_array_equal(c[0, 3], a[0, [3, 3, 3]])
     np.testing.assert_array_equal(c[1, 0], a[1, [0, 1, 1]])  # episode 1 ends at step 1
 
-    # a "network" whose chunk is its input: obs [h * 7] -> actions, identity weights
+    # a "network" whose chunk is its input (identity weights): chunk_actor executes it
     h = 3
-    eye = [(jnp.eye(h * 7), jnp.zeros(h * 7))]
-    params = {"net": eye, "mu": jnp.zeros(h * 7), "sd": jnp.ones(h * 7)}
-    chunks = [np.random.default_rng(i).uniform(-1, 1, (h, 7)).astype(np.float32) for i in range(4)]
-    carry = bc.chunk_carry(h)
-    for t, ch in enumerate(chunks):  # open loop: chunk 0 for steps 0-2, chunk 3 at step 3
-        act, carry = bc.chunk_actor(params, jnp.asarray(ch.reshape(-1)), carry, -1.0)
-        np.testing.assert_allclose(act, chunks[3 * (t // 3)][t % 3], rtol=1e-6)
-    carry, m = bc.chunk_carry(h), 0.5
-    for t, ch in enumerate(chunks):
-        act, carry = bc.chunk_actor(params, jnp.asarray(ch.reshape(-1)), carry, m)
-        made = range(max(0, t - h + 1), t + 1)  # chunks covering step t
-        w = np.array([np.exp(m * (t - s)) for s in made])
-        want = sum(wi * chunks[s][t - s] for wi, s in zip(w, made, strict=True)) / w.sum()
-        np.testing.assert_allclose(act, want, rtol=1e-5)
+    params = {"net": [(jnp.eye(h * 7), jnp.zeros(h * 7))], "mu": jnp.zeros(h * 7),
+              "sd": jnp.ones(h * 7)}  # fmt: skip
+    chunk = np.random.default_rng(0).uniform(-1, 1, (h, 7)).astype(np.float32)
+    act, carry = bc.chunk_actor(params, jnp.asarray(chunk.reshape(-1)), bc.chunk_carry(h), -1.0)
+    np.testing.assert_allclose(act, chunk[0], rtol=1e-6)
+    act, _ = bc.chunk_actor(params, jnp.zeros(h * 7), carry, -1.0)
+    np.testing.assert_allclose(act, chunk[1], rtol=1e-6)  # open loop: the chunk, not the input
 
 
 @pytest.mark.slow

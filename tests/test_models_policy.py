@@ -162,7 +162,7 @@ def test_policy_step_matches_forward_sequence(decoder):
         return policy.forward_sequence(x), jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), outs)
 
     par, rec = both(state, x)
-    for p, r in zip(par, rec, strict=True):
+    for p, r in zip(jax.tree.leaves(par), jax.tree.leaves(rec), strict=True):
         assert p.shape == r.shape
         np.testing.assert_allclose(r, p, rtol=1e-4, atol=1e-5)
     assert par.mean.shape == (B, T, 7) and par.value.shape == (B, T)
@@ -201,3 +201,45 @@ def test_gaussian_log_prob_and_entropy_match_closed_form():
     np.testing.assert_allclose(
         entropy(log_std), np.sum(0.5 * np.log(2 * np.pi * np.e * std**2), -1), rtol=1e-5
     )
+
+
+def test_action_chunk_heads_bc_targets_and_the_actor_executing_them():
+    """model.action_chunk H: the heads add the next H - 1 mean actions, pretraining fits
+    them to the window's later actions, and the actor executes the chunk (open loop here:
+    the second step's action is the first step's chunk, whatever it now sees)."""
+    from types import SimpleNamespace
+
+    from svm_jax import agent
+    from svm_jax.agent import Instructions
+    from svm_jax.pretrain import chunk_targets
+
+    heads = lambda h: build(
+        replace(CFG, model=replace(CFG.model, action_chunk=h, chunk_ensemble=-1.0)), fast_rngs(0)
+    )
+    assert heads(1).heads.chunk is None
+    a = jnp.arange(2 * 5 * 7, dtype=jnp.float32).reshape(2, 5, 7)
+    v = jnp.asarray([[1, 1, 1, 1, 1], [1, 1, 1, 0, 0]], jnp.float32)
+    target, mask = chunk_targets(a, v, 2)  # steps t + 1, t + 2
+    assert target.shape == (2, 5, 2, 7) and mask.shape == (2, 5, 2)
+    np.testing.assert_array_equal(target[0, 1], a[0, 2:4])
+    np.testing.assert_array_equal(mask[0, 3], [1, 0])  # t + 2 is past the window
+    np.testing.assert_array_equal(mask[1, 1], [1, 0])  # t + 2 is past the episode
+
+    policy = heads(3)
+    graphdef, params = nnx.split(policy)
+    obs = random_obs(3, CFG, (1,))
+    tokens, tmask = random_text(4, CFG, 1)
+    out = policy.forward_sequence(jnp.ones((2, 4, CFG.model.d_model)))
+    assert out.chunk.shape == (2, 4, 2, 7) and out.mean.shape == (2, 4, 7)
+    table = Instructions(tokens, tmask, jnp.zeros((1, 4)))
+    act, carry = agent.policy_actor(graphdef, params, table)
+    state = lambda o: SimpleNamespace(
+        obs=jax.tree.map(lambda x: x[0], o), info={"ep": SimpleNamespace(index=jnp.int32(0))}
+    )
+    step = jax.jit(lambda o, c, k: act(state(o), c, k))
+    key = jax.random.key(0)
+    a0, carry = step(obs, carry, key)
+    dec, o0 = policy.step(policy.init_carry(1), policy.encode(obs, tokens, tmask, Gates.make()))
+    np.testing.assert_allclose(a0, jnp.clip(o0.mean[0], -1, 1), rtol=1e-5, atol=1e-6)
+    a1, carry = step(random_obs(5, CFG, (1,)), carry, key)
+    np.testing.assert_allclose(a1, jnp.clip(o0.chunk[0, 0], -1, 1), rtol=1e-5, atol=1e-6)

@@ -42,11 +42,14 @@ _OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
 
 
 class PolicyOut(NamedTuple):
-    """Gaussian action distribution and value: mean, log_std [..., 7]; value [...]."""
+    """Gaussian action distribution and value: mean, log_std [..., 7]; value [...];
+    with ``model.action_chunk`` H > 1, chunk [..., H - 1, 7]: the mean actions of the
+    next H - 1 steps (None when H = 1)."""
 
     mean: jax.Array
     log_std: jax.Array
     value: jax.Array
+    chunk: jax.Array | None = None
 
 
 def gaussian_log_prob(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
@@ -61,12 +64,28 @@ def entropy(log_std: jax.Array) -> jax.Array:
 
 
 class Heads(nnx.Module):
-    """Decoder output y [..., d] -> PolicyOut (mean, clipped log-std, value)."""
+    """Decoder output y [..., d] -> PolicyOut (mean, clipped log-std, value, chunk)."""
 
     def __init__(
-        self, d: int, action_dim: int, log_std_init: float, lo: float, hi: float, *, rngs: nnx.Rngs
+        self,
+        d: int,
+        action_dim: int,
+        log_std_init: float,
+        lo: float,
+        hi: float,
+        chunk: int = 1,
+        ensemble: float = 0.1,
+        *,
+        rngs: nnx.Rngs,
     ):
         self.lo, self.hi = lo, hi
+        self.action_dim, self.horizon, self.ensemble = action_dim, chunk, ensemble
+        self.chunk = (
+            nnx.Linear(d, (chunk - 1) * action_dim, kernel_init=nnx.initializers.normal(0.01),
+                       rngs=rngs)
+            if chunk > 1
+            else None
+        )  # fmt: skip
         self.mean = nnx.Linear(d, action_dim, kernel_init=nnx.initializers.normal(0.01), rngs=rngs)
         self.log_std = nnx.Linear(
             d,
@@ -79,7 +98,10 @@ class Heads(nnx.Module):
 
     def __call__(self, y: jax.Array) -> PolicyOut:
         log_std = jnp.clip(self.log_std(y), self.lo, self.hi)
-        return PolicyOut(self.mean(y), log_std, self.value(y)[..., 0])
+        chunk = None
+        if self.chunk is not None:
+            chunk = self.chunk(y).reshape(*y.shape[:-1], self.horizon - 1, self.action_dim)
+        return PolicyOut(self.mean(y), log_std, self.value(y)[..., 0], chunk)
 
 
 def make_decoder(cfg: Config, rngs: nnx.Rngs) -> MambaDecoder | TransformerDecoder:
@@ -142,9 +164,12 @@ class Policy(nnx.Module):
             rngs=rngs,
         )
         self.decoder = make_decoder(cfg, rngs)
+        if m.action_chunk < 1:
+            raise ValueError(f"model.action_chunk must be >= 1, got {m.action_chunk}")
         self.heads = Heads(
-            m.d_model, m.action_dim, m.log_std_init, m.log_std_min, m.log_std_max, rngs=rngs
-        )
+            m.d_model, m.action_dim, m.log_std_init, m.log_std_min, m.log_std_max,
+            m.action_chunk, m.chunk_ensemble, rngs=rngs,
+        )  # fmt: skip
 
     def fused_tokens(
         self, obs: Any, text_tokens: jax.Array, text_mask: jax.Array, gates: Gates
