@@ -14,8 +14,10 @@ it reports XPASS, and fails, once CoT-RL raises the score from this weaker polic
 ``test_cotrl_raises_the_mean_clipscore_on_the_tiny_preset`` is the issue's test: a
 tiny-preset run trained here with the preset's own sizes (32 expert demonstrations,
 150 BC steps), then the benchmark's measurement on seed 0 with the current defaults
-(no entropy bonus). The same measurement on a copy of such a run, this CPU:
-0.263 -> 0.384 after 60 steps (+0.120; BUILD_NOTES, item 5).
+(no entropy bonus), over 16 evaluation keys. The same measurement on a copy of such a
+run, this CPU: +0.105 ± 0.050 with six-DoF control, +0.101 ± 0.076 with upright control
+(95 %, paired over the 16 keys; BUILD_NOTES, items 5 and 6). With 4 keys the paired
+interval was ± 0.14, wide enough that a freshly trained run read +0.019 and failed.
 """
 
 from __future__ import annotations
@@ -48,13 +50,13 @@ exactly 0, and one that climbs the wrong way (or follows noise) gives <= 0 in
 expectation; the tiny benchmark's rise is 0.061 ± 0.001 over 3 seeds."""
 
 
-def _assert_rise(run):
+def _assert_rise(run, keys=EVAL_KEYS):
     """The benchmark's measurement on seed 0: the mean CLIPScore rises by more than MARGIN."""
     import cotrl_clipscore
 
-    (row,) = cotrl_clipscore.measure(run, [0], STEPS, EVAL_KEYS, RISE, fixed=False)
+    (row,) = cotrl_clipscore.measure(run, [0], STEPS, keys, RISE, fixed=False)
     print(row)
-    assert row["steps"] == STEPS and row["eval_keys"] == EVAL_KEYS
+    assert row["steps"] == STEPS and row["eval_keys"] == keys
     assert row["delta"] > MARGIN, row
 
 
@@ -76,4 +78,4 @@ def test_cotrl_raises_the_mean_clipscore_of_a_cloned_policy(tmp_path, expert_dem
 def test_cotrl_raises_the_mean_clipscore_on_the_tiny_preset(tmp_path):
     run = tmp_path / "run"
     train.main(["--run", str(run), "--phases", "demos,text,summarizer,pretrain"])
-    _assert_rise(run)
+    _assert_rise(run, keys=16)
