@@ -162,8 +162,9 @@ class ModelConfig:
     samples and PPO scores) stays on a_t; a second linear head predicts the H - 1 after
     it, fitted by the same MSE in pretraining, and closed-loop control executes the
     temporal ensemble of the last H predictions of each step (``chunk_ensemble``). A state
-    MLP fitted on 32 demonstrations replays 84 % of them with H = 16 against 34 % with
-    H = 1 (``experiments/bc_state.py --chunk``, BUILD_NOTES)."""
+    MLP fitted on 32 demonstrations replays 81 % of them with H = 16 against 34 % with
+    H = 1, and reaches 22 % on new layouts from 100 (6 % with H = 1;
+    ``experiments/bc_state.py --chunk``, BUILD_NOTES)."""
     chunk_ensemble: float = 0.1
     """m of the temporal ensemble: a prediction made i steps earlier weighs exp(m i)
     (older first, as ACT); -1 runs each chunk open loop, a new one every H steps."""
