@@ -87,9 +87,9 @@ def bc_loss(
 def chunk_targets(actions: jax.Array, valid: jax.Array, h: int) -> tuple[jax.Array, jax.Array]:
     """The actions of steps t + 1 .. t + h of each window step t: targets [B, T, h, A]
     and their mask [B, T, h] (1 where step t + j is valid and inside the window)."""
-    t = actions.shape[1]
-    pad_a = jnp.concatenate([actions, jnp.zeros_like(actions[:, :h])], axis=1)
-    pad_v = jnp.concatenate([valid, jnp.zeros_like(valid[:, :h])], axis=1)
+    b, t = actions.shape[:2]
+    pad_a = jnp.concatenate([actions, jnp.zeros((b, h, actions.shape[2]), actions.dtype)], 1)
+    pad_v = jnp.concatenate([valid, jnp.zeros((b, h), valid.dtype)], axis=1)  # h may exceed t
     idx = jnp.arange(t)[:, None] + jnp.arange(1, h + 1)  # [T, h]
     return pad_a[:, idx], pad_v[:, idx]
 

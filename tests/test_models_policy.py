@@ -224,6 +224,9 @@ def test_action_chunk_heads_bc_targets_and_the_actor_executing_them():
     np.testing.assert_array_equal(target[0, 1], a[0, 2:4])
     np.testing.assert_array_equal(mask[0, 3], [1, 0])  # t + 2 is past the window
     np.testing.assert_array_equal(mask[1, 1], [1, 0])  # t + 2 is past the episode
+    target, mask = chunk_targets(a, v, 7)  # a chunk longer than the window
+    np.testing.assert_array_equal(mask[0, 0], [1, 1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(target[0, 0, :4], a[0, 1:])
 
     policy = heads(3)
     graphdef, params = nnx.split(policy)
