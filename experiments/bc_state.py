@@ -241,16 +241,14 @@ def chunk_actions(actions: np.ndarray, valid: np.ndarray, h: int) -> np.ndarray:
 
 
 def chunk_actor(params: dict, obs: jax.Array, carry: tuple, ensemble: float) -> tuple:
-    """One control step of a chunked MLP (its outputs [h * 7] the actions of the next h
-    steps), executed by ``agent.ensemble_step`` (temporal ensembling with weight
-    ``ensemble``; < 0 open loop). ``carry`` = ``chunk_carry(h)``. Returns (action, carry)."""
-    h = carry[0].shape[0]
-    return agent.ensemble_step(mlp_action(params, obs).reshape(h, -1), carry, ensemble)
-
-
-def chunk_carry(h: int) -> tuple:
-    """``chunk_actor``'s first carry (for h = 1 too: one code path for every --chunk)."""
-    return jnp.zeros((h, 7)), jnp.zeros(h), jnp.zeros((), jnp.int32)
+    """One control step of an MLP whose outputs [h * 7] are the actions of the next h
+    steps: the action itself for h = 1, else ``agent.ensemble_step`` (temporal
+    ensembling with weight ``ensemble``; < 0 open loop). ``carry`` =
+    ``agent.ensemble_carry(h)``. Returns (action [7], carry)."""
+    pred = mlp_action(params, obs).reshape(-1, 7)
+    if pred.shape[0] == 1:
+        return pred[0], carry
+    return agent.ensemble_step(pred, carry, ensemble)
 
 
 def relative_features(s, k: int):
@@ -421,13 +419,14 @@ def main() -> None:
         ok = np.flatnonzero(data["success"] > 0)
         train = ok[: max(len(ok) - args.holdout, 0)][:n][: args.eval_episodes]
         final, _ = run(
-            all_keys[np.resize(train, args.eval_episodes)], (params, chunk_carry(args.chunk))
+            all_keys[np.resize(train, args.eval_episodes)],
+            (params, agent.ensemble_carry(args.chunk)),
         )
         return ci95(np.asarray(final.metrics["success"])[: len(train)])
 
     def evaluate(params, mse, pairs, label, n=0):
         t0 = time.time()
-        final, _ = run(keys, (params, chunk_carry(args.chunk)))
+        final, _ = run(keys, (params, agent.ensemble_carry(args.chunk)))
         m = {k: np.asarray(v) for k, v in final.metrics.items()}
         s, e = ci95(m["success"]), ci95(m["spatial_error_cm"])
         r = replay(params, n) if args.replay and n else (math.nan, math.nan)

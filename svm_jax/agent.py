@@ -85,10 +85,10 @@ def policy_actor(
 
 
 def ensemble_carry(h: int, action_dim: int = 7) -> tuple:
-    """``ensemble_step``'s initial buffers: (sums [h, A], weights [h], step []); () for h = 1."""
+    """``ensemble_step``'s initial carry: (weighted sums [h, A], step []); () for h = 1."""
     if h == 1:
         return ()
-    return jnp.zeros((h, action_dim)), jnp.zeros(h), jnp.zeros((), jnp.int32)
+    return jnp.zeros((h, action_dim)), jnp.zeros((), jnp.int32)
 
 
 def ensemble_step(pred: jax.Array, carry: tuple, m: float) -> tuple[jax.Array, tuple]:
@@ -100,15 +100,16 @@ def ensemble_step(pred: jax.Array, carry: tuple, m: float) -> tuple[jax.Array, t
     oldest). m < 0: each chunk runs open loop, a new one every h steps. Returns
     (action [A], carry); ``ensemble_carry`` gives the first carry.
     """
-    acc, w, t = carry
+    acc, t = carry
     h = acc.shape[0]
     if m < 0:
         acc = jnp.where(t % h == 0, pred, acc)
-        return acc[t % h], (acc, w, t + 1)
-    grow = jnp.exp(jnp.asarray(m, acc.dtype))
-    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * grow + pred
-    w = jnp.concatenate([w[1:], jnp.zeros_like(w[:1])]) * grow + 1.0
-    return acc[0] / w[0], (acc, w, t + 1)
+        return acc[t % h], (acc, t + 1)
+    # acc[j]: the sum of the predictions for step t + j, each weighted exp(m * its age)
+    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * jnp.exp(m) + pred
+    age = jnp.arange(h)  # the predictions for step t: ages 0 .. min(t, h - 1)
+    w = jnp.sum(jnp.where(age <= t, jnp.exp(m * age), 0.0))
+    return acc[0] / w, (acc, t + 1)
 
 
 @functools.cache

@@ -154,6 +154,8 @@ def test_bc_state_action_chunks_and_their_execution():
     (tests/test_agent.py checks both of its modes)."""
     import jax.numpy as jnp
 
+    from svm_jax import agent
+
     bc = _script("bc_state")
     a = np.arange(2 * 4 * 7, dtype=np.float32).reshape(2, 4, 7)
     v = np.array([[1, 1, 1, 1], [1, 1, 0, 0]], np.float32)
@@ -168,7 +170,9 @@ def test_bc_state_action_chunks_and_their_execution():
     params = {"net": [(jnp.eye(h * 7), jnp.zeros(h * 7))], "mu": jnp.zeros(h * 7),
               "sd": jnp.ones(h * 7)}  # fmt: skip
     chunk = np.random.default_rng(0).uniform(-1, 1, (h, 7)).astype(np.float32)
-    act, carry = bc.chunk_actor(params, jnp.asarray(chunk.reshape(-1)), bc.chunk_carry(h), -1.0)
+    act, carry = bc.chunk_actor(
+        params, jnp.asarray(chunk.reshape(-1)), agent.ensemble_carry(h), -1.0
+    )
     np.testing.assert_allclose(act, chunk[0], rtol=1e-6)
     act, _ = bc.chunk_actor(params, jnp.zeros(h * 7), carry, -1.0)
     np.testing.assert_allclose(act, chunk[1], rtol=1e-6)  # open loop: the chunk, not the input
