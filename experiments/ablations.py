@@ -23,8 +23,12 @@ rolls all of them out on the unseen split:
 Seed s gives every variant the same initialisation and batch draws, and every
 model sees the same evaluation episodes, so drops are paired over seeds. Writes
 ``ablations_<preset>.md`` / ``.csv`` / ``.png``: per variant the unseen success
-and spatial error, mean ± 95 % Student-t interval over seeds, the drop from the
-full model and the paper's number beside it.
+and spatial error, mean ± 95 % Student-t interval over seeds (a seed's success is its
+rate over the episodes), the drop from the full model and the paper's number beside
+it; the expert and random references, one policy each, give their success rate over
+the episodes with its Wilson 95 % interval (``svm_jax.report``). The evaluation
+episodes come from the run seed's "eval" task bank of the unseen split
+(``svm_jax.env.bank.ROLES``); CoT-RL fine-tunes on the seen split's "train" bank.
 """
 
 from __future__ import annotations
@@ -53,9 +57,10 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax import sweep  # noqa: E402
 from svm_jax.agent import instruction_table, reference_actor  # noqa: E402
 from svm_jax.data import demos as demos_lib  # noqa: E402
+from svm_jax.env import bank as bank_lib  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
-from svm_jax.evaluate import EVAL_SEED  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
+from svm_jax.report import ci95, fmt, fmt_rate, rate_ci  # noqa: E402
 from svm_jax.runs import load_summarizer, load_text  # noqa: E402
 
 GATED = {  # name -> gates; trained together in one vmap
@@ -73,21 +78,18 @@ PAPER = {"Full model": 67.3, "w/o Depth CNN": 58.2, "w/o Geometric primitives": 
 """Table 2 of the paper: unseen success (%)."""
 
 
-def ci_t(x: np.ndarray) -> tuple[float, float]:
-    """Mean and 95 % Student-t half-width over the first axis (seeds)."""
-    from scipy import stats
-
-    x = np.asarray(x, np.float64)
-    if len(x) < 2:
-        return float(x.mean()), float("nan")
-    return float(x.mean()), float(
-        stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
-    )
+def interval(x: np.ndarray) -> tuple[float, float, float]:
+    """(mean, lo, hi) of the 95 % Student-t interval of x [S] (over seeds)."""
+    m, h = ci95(x)
+    return m, m - h, m + h
 
 
-def fmt(x: np.ndarray, digits: int = 1) -> str:
-    m, h = ci_t(x)
-    return f"{m:.{digits}f} ± {h:.{digits}f}"
+def eval_keys(seed: int, episodes: int) -> jax.Array:
+    """The evaluation episodes' keys [E], from ``fold_in(key(seed), 2)``: apart from
+    seed 0's init and batch keys, ``split(key(seed))`` (``sweep.make_pretrain``). Which
+    layouts they draw is the "eval" bank's job, not the key's."""
+    k = jax.random.fold_in(jax.random.key(seed), bank_lib.ROLES.index("eval"))
+    return jax.random.split(k, episodes)
 
 
 def took(seconds: float, cc: sweep.CompileCounter) -> str:
@@ -139,7 +141,7 @@ class CoTRL:
         from svm_jax.cotrl import train_step
 
         self.text, self.steps = text, steps
-        self.env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed)
+        self.env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="train")
         self.sum_graphdef, sum_params = load_summarizer(run_dir, cfg)
         t = instruction_table(text, self.env.bank.instructions, cfg.text.max_len)
         self.frozen = train_step.Frozen(t.tokens, t.mask, t.goal, sum_params, text.phi_params)
@@ -170,7 +172,7 @@ def evaluate_models(env, graphdef, params, gates: Gates, table, keys, variant, s
 
 def references(cfg, keys, bank, steps: int) -> dict[str, dict[str, np.ndarray]]:
     """Expert and random on the same episodes (state observations; one program)."""
-    plain = tabletop.make("unseen", cfg=cfg.env, seed=EVAL_SEED + cfg.seed, obs_mode="state")
+    plain = tabletop.make("unseen", cfg=cfg.env, seed=cfg.seed, role="eval", obs_mode="state")
     variant = plain.make_variant(bank)
     act, ex0, rand0 = reference_actor(plain)
     from svm_jax.env import rollout
@@ -210,8 +212,8 @@ def verdict(name: str, drop: np.ndarray, err_up: np.ndarray, cotrl_steps: int) -
         return "reference"
     if name == NO_COTRL and cotrl_steps == 0:
         return "identical to the full model by construction (0 CoT-RL steps): CoT-RL not measured"
-    d, dh = ci_t(drop)
-    e, eh = ci_t(err_up)
+    d, dh = ci95(drop)
+    e, eh = ci95(err_up)
     hurts_s = len(drop) > 1 and d - dh > 0
     hurts_e = len(err_up) > 1 and e - eh > 0
     paper = PAPER["Full model"] - PAPER[name]
@@ -229,7 +231,7 @@ def rows_from(res: dict[str, dict[str, np.ndarray]], cotrl_steps: int) -> list[d
     for name in ORDER + [n for n in res if n not in ORDER]:
         if name not in res:
             rows.append({"variant": name, "vs paper": "not run by this command (--no-transformer)",
-                         "_s": (math.nan, math.nan), "_e": (math.nan, math.nan)})  # fmt: skip
+                         "_s": (math.nan,) * 3, "_e": (math.nan,) * 3})  # fmt: skip
             continue
         r = res[name]
         ref = name.endswith("(reference)")
@@ -242,7 +244,7 @@ def rows_from(res: dict[str, dict[str, np.ndarray]], cotrl_steps: int) -> list[d
                     "paper success %": f"{PAPER[name]:.1f}",
                     "paper drop (pp)": f"{PAPER['Full model'] - PAPER[name]:.1f}",
                     "vs paper": verdict(name, drop, err_up, cotrl_steps)}  # fmt: skip
-        rows.append(row | {"_s": ci_t(r["success"]), "_e": ci_t(r["spatial_error_cm"])})
+        rows.append(row | {"_s": interval(r["success"]), "_e": interval(r["spatial_error_cm"])})
     return rows
 
 
@@ -256,13 +258,13 @@ def write(out: Path, header: list[str], rows: list[dict]) -> None:
     md += ["| " + " | ".join(str(r.get(c, "")) for c in COLUMNS) + " |" for r in rows]
     Path(f"{out}.md").write_text("\n".join(md) + "\n")
     with open(f"{out}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=COLUMNS + ["success_mean", "success_ci95",
-                                                    "error_mean", "error_ci95"])  # fmt: skip
+        w = csv.DictWriter(f, fieldnames=COLUMNS + ["success_mean", "success_lo", "success_hi",
+                                                    "error_mean", "error_lo", "error_hi"])  # fmt: skip
         w.writeheader()
         for r in rows:
             w.writerow({c: r.get(c, "") for c in COLUMNS} | {
-                "success_mean": r["_s"][0], "success_ci95": r["_s"][1],
-                "error_mean": r["_e"][0], "error_ci95": r["_e"][1]})  # fmt: skip
+                "success_mean": r["_s"][0], "success_lo": r["_s"][1], "success_hi": r["_s"][2],
+                "error_mean": r["_e"][0], "error_lo": r["_e"][1], "error_hi": r["_e"][2]})  # fmt: skip
     plot(Path(f"{out}.png"), rows)
 
 
@@ -277,16 +279,17 @@ def plot(path: Path, rows: list[dict]) -> None:
     for ax, key, title in ((axes[0], "_s", "unseen success (%)"),
                            (axes[1], "_e", "spatial error (cm)")):  # fmt: skip
         m = [r[key][0] for r in rows]
-        h = [0.0 if math.isnan(r[key][1]) else r[key][1] for r in rows]
+        err = np.nan_to_num([[r[key][0] - r[key][1] for r in rows],
+                             [r[key][2] - r[key][0] for r in rows]])  # fmt: skip
         colors = ["0.6" if r["variant"].endswith("(reference)") else "C0" for r in rows]
-        ax.bar(range(len(rows)), m, yerr=h, capsize=3, color=colors)
+        ax.bar(range(len(rows)), m, yerr=err, capsize=3, color=colors)
         if key == "_s":
             ax.scatter([i for i, r in enumerate(rows) if r["variant"] in PAPER],
                        [PAPER[r["variant"]] for r in rows if r["variant"] in PAPER],
                        marker="_", s=300, color="C3", label="paper (Table 2)", zorder=3)  # fmt: skip
             ax.legend(fontsize=8)
         ax.set_xticks(range(len(rows)), names, rotation=35, ha="right", fontsize=7)
-        ax.set_title(title + ", mean ± 95 % CI over seeds", fontsize=9)
+        ax.set_title(title + ", 95 % CI (seeds; references: episodes)", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -336,10 +339,10 @@ def main(argv: list[str] | None = None) -> None:
     demos = sweep.device_demos(
         data, instruction_table(text, meta["instructions"], cfg.text.max_len)
     )
-    env = tabletop.make("unseen", cfg=cfg.env, seed=EVAL_SEED + cfg.seed)
+    env = tabletop.make("unseen", cfg=cfg.env, seed=cfg.seed, role="eval")
     bank, variant = env.condition()
     table = instruction_table(text, bank.instructions, cfg.text.max_len)
-    keys = jax.random.split(jax.random.key(EVAL_SEED + cfg.seed), episodes)
+    keys = eval_keys(cfg.seed, episodes)
     ep_steps = cfg.env.episode_steps
     res: dict[str, dict[str, np.ndarray]] = {}
     per_seed = lambda a, v, s: a.reshape(v, s, -1).mean(-1)  # [M, E] -> [V, S]
@@ -386,10 +389,11 @@ def main(argv: list[str] | None = None) -> None:
     for n, r in res.items():  # references: intervals over episodes, not seeds
         if n.endswith("(reference)"):
             ep = r["_episodes"]
-            s, e = 100.0 * ep["success"][0], ep["spatial_error_cm"][0]
+            s, e = ep["success"][0], ep["spatial_error_cm"][0]
             row = next(x for x in rows if x["variant"] == n)
-            row |= {"seeds": "-", "unseen success %": fmt(s) + " (over episodes)",
-                    "spatial error cm": fmt(e) + " (over episodes)", "_s": ci_t(s), "_e": ci_t(e)}  # fmt: skip
+            row |= {"seeds": "-", "unseen success %": fmt_rate(s) + " (Wilson, over episodes)",
+                    "spatial error cm": fmt(e) + " (over episodes)",
+                    "_s": tuple(100.0 * v for v in rate_ci(s)), "_e": interval(e)}  # fmt: skip
     command = " ".join(
         ["python experiments/ablations.py", *(sys.argv[1:] if argv is None else argv)]
     )
@@ -411,10 +415,12 @@ def main(argv: list[str] | None = None) -> None:
             else "(`--cotrl-steps 0`), so every row is a pretrained policy and "
             "*w/o CoT-RL* equals the full model by construction"
         ),  # fmt: skip
-        f"- evaluation: unseen split, {episodes} episodes x {ep_steps} steps, the same episodes "
-        "for every model (deterministic mean actions); cells are mean ± 95 % Student-t "
-        "interval over seeds (per-seed value = mean over episodes); drops are paired per seed "
-        "(full − variant for success, variant − full for spatial error)",
+        f'- evaluation: unseen split, "eval" task bank of seed {cfg.seed}, {episodes} episodes '
+        f"x {ep_steps} steps, the same episodes for every model (deterministic mean actions); "
+        "cells are mean ± 95 % Student-t interval over seeds (per-seed value = mean over "
+        "episodes), the references' success its rate with the Wilson 95 % interval over "
+        "episodes; drops are paired per seed (full − variant for success, variant − full for "
+        "spatial error)",
         "- compiles and times: "
         + "; ".join(f"{k}: {v}" for k, v in timings.items())
         + f"; total {time.time() - t_all:.0f} s",

@@ -15,7 +15,7 @@ CLIPScore on that key, before the first and after the last update: a paired,
 low-variance check of the update's direction (no score program is compiled).
 
 Prints one JSON line per seed ({"seed", "before", "after", "delta", ...}) and a
-summary line with the mean delta and its 95 % interval over seeds. Each seed's line
+summary line with the mean delta and its 95 % Student-t interval over seeds. Each seed's line
 also has the per-key scores, ``delta_ci95`` (the paired interval of its delta over the
 evaluation keys: the measurement's own noise, which the interval over seeds misses
 when the seeds share the "before") and ``train_slope`` (the least-squares trend of the
@@ -42,7 +42,7 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.agent import instruction_table  # noqa: E402
 from svm_jax.cotrl import ppo, train_step  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
-from svm_jax.evaluate import ci95  # noqa: E402
+from svm_jax.report import ci95  # noqa: E402
 from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
 
 CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
@@ -130,8 +130,7 @@ def main() -> None:
         print(json.dumps(row), flush=True)
         deltas.append(row["delta"])
     d = np.asarray(deltas)
-    half = 1.96 * d.std(ddof=1) / math.sqrt(len(d)) if len(d) > 1 else float("nan")
-    print(json.dumps({"summary": "delta clip_score", "mean": float(d.mean()), "ci95": half,
+    print(json.dumps({"summary": "delta clip_score", "mean": float(d.mean()), "ci95": ci95(d)[1],
                       "seeds": len(d)}))  # fmt: skip
 
 

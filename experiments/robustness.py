@@ -5,15 +5,18 @@
 
 Table 4: success under distractors (medium, high) and depth noise (10 %, 20 %);
 Table 5: canonical vs held-out paraphrased instructions (success and spatial
-error). Each cell is mean ± 95 % interval over episodes (``svm_jax.evaluate.ci95``),
-with the scripted expert and a uniform random policy beside the run's policy.
+error). A success cell is the rate over episodes with its Wilson 95 % interval, an
+error cell mean ± 95 % Student-t half-width (``svm_jax.report``), with the scripted
+expert and a uniform random policy beside the run's policy. Every condition draws
+from the run seed's "eval" task bank (``evaluate.Evaluator``).
 
 It reuses ``svm_jax.evaluate``'s Evaluator and tables: all six conditions are
 ``tabletop.Variant`` inputs of the seen split's two compiled rollouts, so the
 whole script compiles twice. Writes only under ``--out`` (nothing in RUN_DIR):
 ``robustness_<run>.md`` (header, both tables), ``robustness_<run>.csv`` (one row
-per condition and policy, numeric mean and 95 % half-width) and
-``robustness_<run>.png`` (success per condition with 95 % error bars).
+per condition and policy: success rate with its Wilson bounds, error mean with its
+Student-t half-width) and ``robustness_<run>.png`` (success per condition with
+Wilson 95 % error bars).
 """
 
 from __future__ import annotations
@@ -35,10 +38,11 @@ import provenance  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax import evaluate  # noqa: E402
+from svm_jax.report import ci95, rate_ci  # noqa: E402
 
 POLICIES = ("policy", "expert", "random")
-COLUMNS = ["table", "condition", "policy", "episodes", "success_pct", "success_pct_ci95",
-           "spatial_error_cm", "spatial_error_cm_ci95"]  # fmt: skip
+COLUMNS = ["table", "condition", "policy", "episodes", "success_pct", "success_pct_lo",
+           "success_pct_hi", "spatial_error_cm", "spatial_error_cm_ci95"]  # fmt: skip
 
 
 class RecordingEvaluator(evaluate.Evaluator):
@@ -74,22 +78,23 @@ def load(run: Path, runs: list[str], which: str):
 
 
 def numeric_rows(raw: dict[str, dict[str, dict]]) -> list[dict]:
-    """One row per (condition, policy): mean and 95 % half-width of success and error."""
+    """One row per (condition, policy): success rate (%) and its Wilson 95 % bounds;
+    spatial error mean and its Student-t 95 % half-width."""
     rows = []
     for cond, res in raw.items():
         table = "5" if cond.startswith("paraphrase") else "4"
         for p in POLICIES:
-            s, sh = evaluate.ci95(100.0 * res[p]["success"])
-            e, eh = evaluate.ci95(res[p]["spatial_error_cm"])
+            s, lo, hi = (100.0 * v for v in rate_ci(res[p]["success"]))
+            e, eh = ci95(res[p]["spatial_error_cm"])
             rows.append({"table": table, "condition": cond, "policy": p,
                          "episodes": len(res[p]["success"]), "success_pct": round(s, 2),
-                         "success_pct_ci95": round(sh, 2), "spatial_error_cm": round(e, 2),
-                         "spatial_error_cm_ci95": round(eh, 2)})  # fmt: skip
+                         "success_pct_lo": round(lo, 2), "success_pct_hi": round(hi, 2),
+                         "spatial_error_cm": round(e, 2), "spatial_error_cm_ci95": round(eh, 2)})  # fmt: skip
     return rows
 
 
 def plot(rows: list[dict], path: Path, title: str) -> Path:
-    """Grouped bars: success % per condition, one bar per policy, 95 % error bars."""
+    """Grouped bars: success % per condition, one bar per policy, Wilson 95 % error bars."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -102,7 +107,8 @@ def plot(rows: list[dict], path: Path, title: str) -> Path:
         sel = {r["condition"]: r for r in rows if r["policy"] == p}
         x = np.arange(len(conds)) + (i - (len(POLICIES) - 1) / 2) * width
         y = [sel[c]["success_pct"] for c in conds]
-        err = [np.nan_to_num(sel[c]["success_pct_ci95"]) for c in conds]
+        err = np.nan_to_num([[sel[c]["success_pct"] - sel[c]["success_pct_lo"] for c in conds],
+                             [sel[c]["success_pct_hi"] - sel[c]["success_pct"] for c in conds]])  # fmt: skip
         ax.bar(x, y, width, yerr=err, capsize=3, label=p)
     ax.set_xticks(np.arange(len(conds)), [c.replace(", ", "\n") for c in conds], fontsize=8)
     ax.set_ylabel("success % (95 % CI)")
@@ -135,7 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     md = [provenance.header(f"Robustness of {name} (Tables 4 and 5)", cfg.name,
                             ["experiments/robustness.py", *(argv or sys.argv[1:])]),  # fmt: skip
           f"{ev.episodes} episodes per condition, {len(policies)} run(s); "
-          "cells are mean ± 95 % interval over episodes.\n"]  # fmt: skip
+          "success cells are the rate with its Wilson 95 % interval over episodes, error "
+          "cells mean ± 95 % Student-t half-width; episodes from the \"eval\" task bank.\n"]  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:  # write_table also writes per-table files
         md.append(evaluate.write_table(Path(tmp) / "table4", "Table 4: robustness (success %)",
                                        evaluate.table4(ev)))  # fmt: skip

@@ -11,10 +11,15 @@ Tables (markdown ``tables.md`` and one CSV per table under RUN_DIR/eval/):
 * Table 4: robustness: distractors medium / high, depth noise 10 % / 20 %;
 * Table 5: canonical vs paraphrased (held-out templates) instructions.
 
-Each cell is mean ± 95 % confidence interval (1.96 standard errors over episodes;
-with several ``--runs``, over the pooled episodes of all seeds). Beside the
-trained policy, each table has the scripted expert (upper reference: it reads the
-simulator state) and a uniform random policy (lower reference).
+A success cell is the rate over episodes with its Wilson 95 % interval,
+"31.2 [18.0, 48.6]"; spatial error and the fraction of subtasks done (a mean of
+per-episode fractions, not a proportion of episodes) are mean ± 95 % Student-t
+half-width (``svm_jax.report``). With several ``--runs`` both are over the pooled
+episodes of all seeds. Beside the trained policy, each table has the scripted
+expert (upper reference: it reads the simulator state) and a uniform random policy
+(lower reference). Every condition draws from the split's "eval" task bank
+(``svm_jax.env.bank.ROLES``), disjoint from the "train" bank the demonstrations and
+CoT-RL drew from.
 
 ``--instructions FILE`` evaluates on hand-written tasks instead: JSON lines, each
 ``{"scene": [{"color", "shape", "size"}, ...], "spec": <task spec JSON>,
@@ -27,7 +32,6 @@ import argparse
 import csv
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -41,23 +45,7 @@ import numpy as np  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
-
-EVAL_SEED = 1_000_003
-"""Task banks for evaluation are drawn with seed EVAL_SEED + cfg.seed (training uses cfg.seed)."""
-
-
-def ci95(x: np.ndarray) -> tuple[float, float]:
-    """Mean and the half-width of its normal-approximation 95 % interval."""
-    x = np.asarray(x, np.float64)
-    if len(x) < 2:
-        return float(x.mean()) if len(x) else float("nan"), float("nan")
-    return float(x.mean()), float(1.96 * x.std(ddof=1) / math.sqrt(len(x)))
-
-
-def fmt(x: np.ndarray, scale: float = 1.0, digits: int = 1) -> str:
-    m, h = ci95(np.asarray(x) * scale)
-    return f"{m:.{digits}f} ± {h:.{digits}f}"
-
+from svm_jax.report import fmt, fmt_rate  # noqa: E402
 
 # --------------------------------------------------------------------------- rollouts
 
@@ -100,12 +88,13 @@ class Evaluator:
     """A task bank to use for every condition instead of the split's sampled ones."""
 
     def envs(self, split: str) -> tuple[Any, Any]:
-        """(rendering, state-only) envs of a split, built once."""
+        """(rendering, state-only) envs of a split, built once, on the run seed's "eval"
+        task bank (the same bank in both)."""
         from svm_jax.env import tabletop
 
         if split not in self._envs:
-            seed = EVAL_SEED + self.cfg.seed
-            make = lambda **o: tabletop.make(split, cfg=self.cfg.env, seed=seed, **o)
+            make = lambda **o: tabletop.make(split, cfg=self.cfg.env, seed=self.cfg.seed,
+                                             role="eval", **o)  # fmt: skip
             self._envs[split] = (make(), make(obs_mode="state"))
         return self._envs[split]
 
@@ -146,9 +135,12 @@ class Evaluator:
 
 
 def _row(name: str, res: dict) -> dict:
+    """One policy's row: success rate (float) and its cell with the Wilson interval;
+    spatial error and the fraction of subtasks done (a mean of per-episode fractions)
+    as mean ± Student-t half-width."""
     return {"policy": name, "episodes": len(res["success"]),
             "success": float(np.mean(res["success"])),
-            "success_pct": fmt(res["success"], 100.0),
+            "success_pct": fmt_rate(res["success"]),
             "spatial_error_cm": fmt(res["spatial_error_cm"]),
             "subtasks_pct": fmt(res["subtasks"] / np.maximum(res["n_subtasks"], 1), 100.0)}  # fmt: skip
 
@@ -169,7 +161,7 @@ def handwritten(ev: Evaluator, path: str) -> list[dict]:
     the expert and random over the episodes that drew it (resets draw tasks uniformly)."""
     from svm_jax.env import handwritten as hw
 
-    ev.bank = hw.bank_from_file(ev.cfg.env, "seen", path, seed=ev.cfg.seed)
+    ev.bank = hw.bank_from_file(ev.cfg.env, "seen", path, seed=ev.cfg.seed, role="eval")
     res = ev.condition("seen")
     bank = ev.bank
     rows = []
@@ -177,7 +169,7 @@ def handwritten(ev: Evaluator, path: str) -> list[dict]:
         r = {"task": i, "instruction": text}
         for name in ("policy", "expert", "random"):
             sel = res[name]["bank_index"] == i
-            r[f"{name} success %"] = fmt(res[name]["success"][sel], 100.0) if sel.any() else "-"
+            r[f"{name} success %"] = fmt_rate(res[name]["success"][sel])
             r["episodes"] = int(sel.sum())
         rows.append(r)
     return rows
@@ -208,7 +200,7 @@ def table1(ev: Evaluator) -> list[dict]:
     for name in ("policy", "expert", "random"):
         r = {"policy": name}
         for s, res in results.items():
-            r[f"{s} success %"] = fmt(res[name]["success"], 100.0)
+            r[f"{s} success %"] = fmt_rate(res[name]["success"])
             r[f"{s} error cm"] = fmt(res[name]["spatial_error_cm"])
         rows.append(r)
     return rows
@@ -219,7 +211,7 @@ def table4(ev: Evaluator) -> list[dict]:
              "distractors high": {"distractors": "high"},
              "depth noise 10%": {"depth_noise": 0.1}, "depth noise 20%": {"depth_noise": 0.2}}  # fmt: skip
     results = {c: ev.condition("seen", **o) for c, o in conds.items()}
-    return [{"policy": n, **{f"{c} success %": fmt(results[c][n]["success"], 100.0) for c in conds}}
+    return [{"policy": n, **{f"{c} success %": fmt_rate(results[c][n]["success"]) for c in conds}}
             for n in ("policy", "expert", "random")]  # fmt: skip
 
 
@@ -230,7 +222,7 @@ def table5(ev: Evaluator) -> list[dict]:
     for n in ("policy", "expert", "random"):
         r = {"policy": n}
         for c in conds:
-            r[f"{c} success %"] = fmt(results[c][n]["success"], 100.0)
+            r[f"{c} success %"] = fmt_rate(results[c][n]["success"])
             r[f"{c} error cm"] = fmt(results[c][n]["spatial_error_cm"])
         rows.append(r)
     return rows

@@ -147,8 +147,11 @@ def make_evaluate(env: Any, graphdef: nnx.GraphDef, steps: int):
     """jit(evaluate(params [M, ...], gates [M], table, keys [E], variant) -> final metrics).
 
     Every model rolls out (deterministic mean actions, recurrent decoder) on the same
-    E episode keys of ``variant``'s bank (common random numbers across variants).
-    Returns a dict of per-episode metrics [M, E] (success, spatial_error_cm, ...).
+    E episode keys of ``variant``'s bank (common random numbers across variants); that
+    bank should be an "eval" one (``tabletop.make(split, role="eval")``'s or its
+    ``condition``'s), disjoint from the "train" bank the demonstrations came from.
+    Returns a dict of per-episode metrics [M, E] (success, spatial_error_cm, ...): a
+    model's success rate is a proportion of episodes (``report.fmt_rate``).
     """
 
     def one(params, gates, table, keys, variant):

@@ -6,6 +6,12 @@ instruction text, and the expert's plan: pick-and-place / push primitives whose
 targets are relative to a reference object's current position. Layouts are
 rejection-sampled so that objects do not overlap and every planned target lies
 in the workspace, clear of the other objects.
+
+A bank is drawn from a (seed, role) pair: the seed says which run, the role
+(``ROLES``) which of its banks: "train" (demonstrations, pretraining, CoT-RL),
+"dagger" (the states a learner visits to be relabelled) or "eval" (every
+evaluation). Each role has its own random streams (``streams``), so no two roles
+of a seed share a draw and a number on "new layouts" means layouts never trained on.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ CLEARANCE = 0.02
 """Least gap between object footprints on the table (twice this) and around targets."""
 REACH_LO = np.array([0.28, -0.30])
 REACH_HI = np.array([0.74, 0.30])
+ROLES = ("train", "dagger", "eval")
+"""Which bank of a seed a consumer draws from (see the module docstring)."""
 
 
 class Plan(NamedTuple):
@@ -203,19 +211,37 @@ def _layout(rng: np.random.Generator, on: np.ndarray, cat) -> np.ndarray | None:
     return pos
 
 
+def streams(seed: int, role: str = "train") -> tuple[np.random.Generator, random.Random]:
+    """The (numpy, Python) random streams of ``role``'s bank of ``seed`` (0 <= seed < 2**32).
+
+    numpy's is seeded by ``SeedSequence([seed, ROLES.index(role)])``, Python's by
+    ``seed + ROLES.index(role) * 2**32``: distinct for every (seed, role), and for
+    "train" (index 0) the same as ``default_rng(seed)`` and ``Random(seed)``, the
+    streams banks were drawn from before roles existed.
+    """
+    if role not in ROLES:
+        raise ValueError(f"unknown bank role {role!r}; known: {list(ROLES)}")
+    seed = int(seed)
+    if not 0 <= seed < 2**32:
+        raise ValueError(f"bank seed {seed}: must be in [0, 2**32)")
+    i = ROLES.index(role)
+    return np.random.default_rng(np.random.SeedSequence([seed, i])), random.Random(seed + (i << 32))
+
+
 def sample_bank(
     cfg: EnvConfig,
     split: str,
     n: int,
     seed: int,
     tokenize: Callable[[list[str], int], tuple[np.ndarray, np.ndarray]] | None = None,
+    role: str = "train",
 ) -> Bank:
-    """Sample ``n`` feasible episodes of ``split`` (seen | unseen | long_horizon); the
-    atomic splits draw from ``cfg.families``."""
+    """Sample ``n`` feasible episodes of ``split`` (seen | unseen | long_horizon) from
+    the streams of (``seed``, ``role``) (``streams``; ``ROLES``); the atomic splits draw
+    from ``cfg.families``."""
     cat = scene.catalogue(split)
     k_all = len(cat)
-    rng = np.random.default_rng(seed)
-    prng = random.Random(seed)
+    rng, prng = streams(seed, role)
     lo, hi = DISTRACTORS.get(cfg.distractors, (None, None))
     if lo is None:
         raise ValueError(f"EnvConfig.distractors={cfg.distractors!r}; known: {sorted(DISTRACTORS)}")

@@ -22,8 +22,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from svm_jax.config import EnvConfig
 from svm_jax.env import bank as bank_lib
 from svm_jax.env import scene as scene_lib
@@ -66,8 +64,11 @@ def _slots(scene: tuple[ObjectDesc, ...], cat, where: str) -> list[int]:
     return out
 
 
-def bank_from_file(cfg: EnvConfig, split: str, path: str | Path, seed: int = 0) -> bank_lib.Bank:
-    """A Bank whose entries are the file's tasks, in order."""
+def bank_from_file(
+    cfg: EnvConfig, split: str, path: str | Path, seed: int = 0, role: str = "eval"
+) -> bank_lib.Bank:
+    """A Bank whose entries are the file's tasks, in order; their layouts are drawn from
+    the (seed, role) stream of ``bank.streams`` (hand-written tasks are evaluated)."""
     p = Path(path)
     if not p.exists():
         raise TaskFileError(f"{p}: no such file")
@@ -75,7 +76,7 @@ def bank_from_file(cfg: EnvConfig, split: str, path: str | Path, seed: int = 0) 
     if not lines:
         raise TaskFileError(f"{p}: no tasks")
     cat = scene_lib.catalogue(split)
-    rng = np.random.default_rng(seed)
+    rng, _ = bank_lib.streams(seed, role)
     rows = []
     for n, ln in lines:
         where = f"{p}:{n}"

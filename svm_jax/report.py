@@ -1,0 +1,79 @@
+"""Intervals and table cells for every report: Wilson for proportions, Student-t for means.
+
+A success rate is a proportion of episodes, k successes out of n, and gets the Wilson
+score interval (``wilson``, ``rate_ci``, ``fmt_rate``: "31.2 [18.0, 48.6]"): unlike
+the normal approximation it stays inside [0, 1] and is not empty at 0/n or n/n
+(0/16 is compatible with a rate of up to 19 %). Any other quantity (spatial error,
+the fraction of a chain's subtasks done, a per-seed mean) is a mean over samples and
+gets mean ± the 95 % Student-t half-width (``ci95``, ``fmt``: "12.3 ± 4.5").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wilson(k: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (lo, hi) of a proportion, k successes in n trials;
+    (nan, nan) for n = 0. z = 1.96 is the 95 % interval."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    if not 0 <= k <= n:
+        raise ValueError(f"wilson: k={k} successes out of n={n}")
+    p, z2 = k / n, z * z
+    centre = (p + z2 / (2 * n)) / (1 + z2 / n)
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
+    return max(centre - half, 0.0), min(centre + half, 1.0)
+
+
+def _counts(successes: np.ndarray | float, n: int | None) -> tuple[float, int]:
+    """(k, n) from a per-episode 0/1 array [n], or from k and n."""
+    if n is not None:
+        return float(successes), int(n)
+    s = np.asarray(successes, np.float64).reshape(-1)
+    if not np.all((s == 0) | (s == 1)):
+        raise ValueError("a success rate needs per-episode 0/1 outcomes; for a mean of "
+                         "fractions use report.ci95 / report.fmt")  # fmt: skip
+    return float(s.sum()), len(s)
+
+
+def rate_ci(
+    successes: np.ndarray | float, n: int | None = None, z: float = 1.96
+) -> tuple[float, float, float]:
+    """(rate, lo, hi) of per-episode outcomes successes [n] in {0, 1}, or of k = successes
+    out of ``n``; lo, hi the Wilson interval. All nan for no episodes."""
+    k, n = _counts(successes, n)
+    lo, hi = wilson(k, n, z)
+    return (k / n if n else float("nan")), lo, hi
+
+
+def fmt_rate(
+    successes: np.ndarray | float, n: int | None = None, scale: float = 100.0, digits: int = 1
+) -> str:
+    """A success rate with its Wilson 95 % interval, "31.2 [18.0, 48.6]" (per cent by
+    default); "-" for no episodes. ``successes``: per-episode 0/1 [n], or k with ``n``."""
+    p, lo, hi = rate_ci(successes, n)
+    if math.isnan(p):
+        return "-"
+    return f"{p * scale:.{digits}f} [{lo * scale:.{digits}f}, {hi * scale:.{digits}f}]"
+
+
+def ci95(x: np.ndarray) -> tuple[float, float]:
+    """Mean of x [n] and the half-width of its 95 % Student-t interval (n - 1 degrees of
+    freedom); the half-width is nan below 2 samples, the mean too for none."""
+    from scipy import stats
+
+    x = np.asarray(x, np.float64).reshape(-1)
+    if len(x) < 2:
+        return float(x.mean()) if len(x) else float("nan"), float("nan")
+    t = float(stats.t.ppf(0.975, len(x) - 1))
+    return float(x.mean()), t * float(x.std(ddof=1)) / math.sqrt(len(x))
+
+
+def fmt(x: np.ndarray, scale: float = 1.0, digits: int = 1) -> str:
+    """Mean ± 95 % Student-t half-width of x * scale, "12.3 ± 4.5" (not for success
+    rates: ``fmt_rate``)."""
+    m, h = ci95(np.asarray(x, np.float64) * scale)
+    return f"{m:.{digits}f} ± {h:.{digits}f}"

@@ -1,0 +1,68 @@
+"""svm_jax.report: Wilson intervals for success rates, Student-t for means, against scipy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from svm_jax import report
+
+CASES = [(0, 16), (1, 16), (5, 16), (8, 16), (15, 16), (16, 16), (0, 1), (1, 1), (3, 7),
+         (14, 16), (244, 256), (50, 100)]  # fmt: skip
+
+
+@pytest.mark.parametrize("k, n", CASES)
+def test_wilson_matches_scipy_binomtest(k, n):
+    ref = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    lo, hi = report.wilson(k, n, z=stats.norm.ppf(0.975))
+    assert lo == pytest.approx(ref.low, abs=1e-12) and hi == pytest.approx(ref.high, abs=1e-12)
+    lo, hi = report.wilson(k, n)  # z = 1.96
+    assert lo == pytest.approx(ref.low, abs=1e-4) and hi == pytest.approx(ref.high, abs=1e-4)
+    assert 0.0 <= lo <= k / n <= hi <= 1.0
+
+
+def test_wilson_is_not_empty_at_the_ends_and_nan_without_trials():
+    lo, hi = report.wilson(0, 16)
+    assert lo == 0.0 and hi == pytest.approx(0.194, abs=1e-3)  # 0/16: up to 19 % still fits
+    lo, hi = report.wilson(16, 16)
+    assert hi == 1.0 and lo == pytest.approx(0.806, abs=1e-3)
+    assert all(math.isnan(v) for v in report.wilson(0, 0))
+    with pytest.raises(ValueError, match="k=17"):
+        report.wilson(17, 16)
+
+
+def test_fmt_rate_from_outcomes_or_counts():
+    outcomes = (np.arange(16) < 5).astype(np.float32)
+    ref = stats.binomtest(5, 16).proportion_ci(method="wilson")
+    want = f"31.2 [{100 * ref.low:.1f}, {100 * ref.high:.1f}]"
+    assert report.fmt_rate(outcomes) == want == report.fmt_rate(5, 16)
+    assert report.fmt_rate(np.zeros(16)) == "0.0 [0.0, 19.4]"
+    assert report.fmt_rate(np.ones(4), scale=1.0, digits=2) == "1.00 [0.51, 1.00]"
+    assert report.fmt_rate(np.zeros(0)) == "-"
+    with pytest.raises(ValueError, match="0/1 outcomes"):
+        report.fmt_rate(np.array([0.5, 1.0]))  # a mean of fractions is not a proportion
+
+
+def test_ci95_is_the_student_t_interval():
+    x = np.array([3.0, 1.0, 4.0, 1.0, 5.0])
+    m, h = report.ci95(x)
+    lo, hi = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+    assert m == pytest.approx(x.mean()) and h == pytest.approx((hi - lo) / 2, rel=1e-12)
+    assert report.fmt(x, scale=10.0) == f"{10 * m:.1f} ± {10 * h:.1f}"
+    assert math.isnan(report.ci95(np.ones(1))[1]) and math.isnan(report.ci95(np.zeros(0))[0])
+
+
+def test_eval_row_of_no_success_shows_a_nonzero_upper_bound():
+    from svm_jax import evaluate
+
+    n = 16
+    res = {"success": np.zeros(n, np.float32), "spatial_error_cm": np.linspace(5, 20, n),
+           "subtasks": np.zeros(n), "n_subtasks": np.ones(n)}  # fmt: skip
+    row = evaluate._row("policy", res)
+    assert row["success"] == 0.0 and row["episodes"] == n
+    assert row["success_pct"] == "0.0 [0.0, 19.4]"
+    assert row["spatial_error_cm"] == report.fmt(res["spatial_error_cm"])
+    assert row["subtasks_pct"].endswith("± 0.0")  # a mean of fractions: mean ± t
