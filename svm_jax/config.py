@@ -19,8 +19,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-PROPRIO_DIM = 10
-"""Proprioception: end-effector position (3), rotation as two matrix columns (6), gripper width (1)."""
+PROPRIO_DIM = 14
+"""Proprioception: end-effector position (3), rotation as two matrix columns (6), gripper
+width (1), the controller's commanded position relative to the hand (3, in units of
+``tabletop.TARGET_LEASH``) and its commanded yaw relative to the hand's (1, in units of
+``tabletop.MAX_DROT``): everything the controller holds is in every observation."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,6 +69,11 @@ class EnvConfig:
     """The controller ignores the actions' roll and pitch: the hand points down and turns
     about the vertical only, as the scripted expert always holds it (``tabletop.command``
     says why); false executes the full 6-DoF delta pose."""
+    control: str = "integrator"
+    """What an action's translation and turn are applied to: hand (the measured hand pose
+    each step, so an action means the same motion from the same observation) | integrator
+    (the previous commanded pose, on a TARGET_LEASH leash). BUILD_NOTES.md, "Control",
+    has the measurement behind the default."""
     ik_damping: float = 0.05
     """Damping lambda of the least-squares IK."""
     ik_iters: int = 2
@@ -321,6 +329,18 @@ class TrainConfig:
     bc_lr: float = 1e-3
     bc_nll_weight: float = 0.1
     """Weight of the Gaussian NLL that fits log-std (mean detached; 0 = MSE only)."""
+    dagger_rounds: int = 0
+    """DAgger rounds after pretraining (Ross et al. 2011; 0 skips the phase, as the paper
+    has none): each rolls the policy and the expert out beta-mixed on the "dagger" task
+    bank, labels every visited state with the expert's action, adds the episodes to the
+    demonstrations and refits the policy on the aggregate."""
+    dagger_episodes: int = 16
+    """Episodes rolled out per DAgger round (in batches of demo_batch worlds)."""
+    dagger_beta: float = 0.5
+    """beta of round 1; round i executes the expert in an episode with probability
+    beta ** i, else the policy (one coin per episode: ``rollout.mixture`` says why)."""
+    dagger_steps: int = 50
+    """Pretraining steps of the refit after each DAgger round (its optimizer continued)."""
     cotrl_steps: int = 4
     """CoT-RL train steps (0 skips the phase)."""
     eval_episodes: int = 16
@@ -421,6 +441,8 @@ PRESETS: dict[str, Config] = {
             bc_batch=32,
             bc_window=0,
             bc_lr=3e-4,
+            dagger_episodes=256,
+            dagger_steps=2000,
             cotrl_steps=2000,
             eval_episodes=256,
             eval_batch=128,
@@ -516,6 +538,7 @@ _CHOICES = {
     "env.distractors": ("none", "medium", "high"),
     "env.paraphrase": ("canonical", "train", "heldout"),
     "env.obs_mode": ("full", "state"),
+    "env.control": ("hand", "integrator"),
     "text.encoder": ("t5", "clip"),
     "text.feed_forward": ("relu", "gated-gelu"),
     "model.decoder": ("mamba", "transformer"),
@@ -546,7 +569,7 @@ def check(cfg: Config) -> None:
         "model.action_chunk",
         "cotrl.beam_width", "cotrl.beam_horizon", "cotrl.num_envs", "train.demo_episodes",
         "train.demo_batch", "train.bc_batch", "train.eval_episodes", "train.eval_batch",
-        "train.ckpt_every", "train.log_every",
+        "train.ckpt_every", "train.log_every", "train.dagger_episodes", "train.dagger_steps",
     ]  # fmt: skip
     for path in positive:
         section, name = path.split(".")
@@ -568,6 +591,11 @@ def check(cfg: Config) -> None:
             raise ConfigError(f"mesh.data: {cfg.mesh.data} does not divide {path} {n}")
     if not 0.0 <= cfg.env.depth_noise <= 1.0:
         raise ConfigError(f"env.depth_noise: {cfg.env.depth_noise} is not in [0, 1]")
+    t = cfg.train
+    if t.dagger_rounds < 0:
+        raise ConfigError(f"train.dagger_rounds: must be >= 0, got {t.dagger_rounds}")
+    if not 0.0 <= t.dagger_beta <= 1.0:
+        raise ConfigError(f"train.dagger_beta: {t.dagger_beta} is not in [0, 1]")
 
 
 def to_dict(cfg: Config) -> dict[str, Any]:

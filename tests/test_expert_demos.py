@@ -75,23 +75,6 @@ def chains():
     return bank_lib.sample_bank(get_preset("tiny").env, "long_horizon", 24, seed=2)
 
 
-def test_task_of_primitive_follows_the_specs(chains):
-    # host reference: order_by_size moves all cubes but the largest, every other task one object
-    from svm_jax.env import expert, tasks
-
-    for i, spec in enumerate(chains.specs):
-        per = [len(t.objects) - 1 if t.family == "order_by_size" else 1 for t in spec.tasks]
-        task = tasks.TaskArrays(chains.family[i], chains.a[i], chains.b[i], chains.row[i],
-                                chains.offset[i], chains.row_sign[i], chains.n_tasks[i])  # fmt: skip
-        p = 0
-        for j, n in enumerate(per):
-            for k in range(n):
-                t, first, last = expert.task_of_primitive(task, p)
-                assert (int(t), int(first), bool(last)) == (j, p - k, k == n - 1)
-                p += 1
-        assert p == int((chains.plan.kind[i] > 0).sum())
-
-
 def test_chains_put_at_most_one_object_on_a_base_or_in_a_bowl(chains):
     for i in range(len(chains)):
         holds: dict[int, int] = {}  # object -> what it rests on
@@ -131,8 +114,8 @@ def test_push_depth_is_the_footprint_on_the_push_line(state_env):
             rot = np.eye(3)
             rot[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
             u = np.array([np.cos(ang), np.sin(ang)])
-            got = float(ex._depth(k, jnp.asarray(rot), jnp.asarray(u)))
-            rear = float(ex._rear(k, jnp.asarray(rot), jnp.asarray(u)))
+            got = float(ex._depth(k, jnp.float32(yaw), jnp.asarray(u)))
+            rear = float(ex._rear(k, jnp.float32(yaw), jnp.asarray(u)))
             if int(ex.sym[k]) == expert_lib.ROUND:
                 assert got == pytest.approx(float(state_env.geom.half_w[k]))
                 continue

@@ -11,8 +11,11 @@ On-disk format (a directory):
   ``proprio`` [N, T, P]; ``actions`` [N, T, 7] in [-1, 1]; ``valid`` [N, T]
   (1 while the episode runs); per episode ``tokens`` [N, L] int32,
   ``token_mask`` [N, L], ``success`` [N], ``spatial_error_cm`` [N],
-  ``subtasks`` [N], ``n_subtasks`` [N], ``bank_index`` [N].
-- ``meta.json``: split, preset, seed, the env config, and per episode the
+  ``subtasks`` [N], ``n_subtasks`` [N], ``bank_index`` [N]. A DAgger round
+  (``svm_jax.train``) records the expert's labels as ``actions`` and adds what ran:
+  ``executed`` [N, T, 7] and ``followed`` [N, T] (1 where that was the expert's).
+- ``meta.json``: split, preset, seed, the task bank's role (``bank.ROLES``;
+  demonstrations are drawn from "train"), the env config, and per episode the
   instruction text, the task spec (JSON form of ``svm_jax.env.spec``), the
   scene (colour, shape, size per catalogue slot) and the task family.
 """
@@ -49,14 +52,10 @@ def family_of(spec: Any) -> str:
     return "long_horizon" if isinstance(spec, ChainSpec) else spec.family
 
 
-def expert_actor(env: tabletop.TabletopEnv) -> tuple[rollout.ActFn, expert_lib.ExpertState]:
-    ex = expert_lib.Expert(env)
-
-    def act(state, carry, key):
-        del key
-        return ex.act(state, carry)
-
-    return act, expert_lib.init()
+def expert_actor(env: tabletop.TabletopEnv) -> tuple[rollout.ActFn, jax.Array]:
+    """The scripted expert as a rollout actor: (act, carry0); it keeps no memory, so its
+    carry is an unused zero."""
+    return expert_lib.Expert(env).act, expert_lib.init()
 
 
 _ROLLOUTS: dict[tuple, Any] = {}
@@ -107,9 +106,12 @@ def generate(
         final, traj = run(jax.random.split(k, batch), carry0, variant)
         n = min(batch, episodes - i * batch)
         ep = final.info["ep"]
+        labels, extra = traj.action, {}
+        if isinstance(labels, rollout.Labelled):  # DAgger: labelled by one, executed by another
+            labels, extra = labels.label, {"executed": labels.executed, "followed": labels.followed}
         out = {
-            "actions": traj.action, "valid": traj.valid, "tokens": ep.tokens,
-            "token_mask": ep.token_mask, "bank_index": ep.index,
+            "actions": labels, "valid": traj.valid, "tokens": ep.tokens,
+            "token_mask": ep.token_mask, "bank_index": ep.index, **extra,
             **{m: final.metrics[m] for m in ("success", "spatial_error_cm", "subtasks", "n_subtasks")},
         }  # fmt: skip
         if record_obs:
@@ -142,6 +144,7 @@ def save(
     bank = env.bank
     idx = data["bank_index"].tolist()
     meta = meta | {
+        "role": env.role,
         "env": dataclasses.asdict(env.cfg),
         "instructions": [bank.instructions[i] for i in idx],
         "specs": [bank.specs[i].to_json() for i in idx],
@@ -164,18 +167,24 @@ def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def batch_at(
-    data: dict[str, np.ndarray], step: int, batch: int, window: int, seed: int
+    data: dict[str, np.ndarray],
+    step: int,
+    batch: int,
+    window: int,
+    seed: int,
+    among: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """The training batch of ``step``: a pure function of (seed, step), so a resumed
     run draws exactly the batches an uninterrupted one would.
 
-    Episodes are drawn among the successful ones; a window of ``window`` steps
+    Episodes are drawn among the rows ``among`` (None: the successful ones; DAgger
+    trains on the failed episodes' relabelled steps too); a window of ``window`` steps
     (0 = the whole episode) starts inside the episode's valid steps. Returns
     per-step fields [batch, window, ...], per-episode fields [batch, ...] and
     ``episode`` [batch] (the row of ``data`` each window comes from).
     """
     rng = np.random.default_rng([seed, step])
-    eps = np.flatnonzero(data["success"] > 0)
+    eps = np.flatnonzero(data["success"] > 0) if among is None else np.asarray(among)
     if len(eps) == 0:
         raise ValueError("demonstrations: no successful episode to train on")
     t_all = data["valid"].shape[1]
@@ -191,6 +200,25 @@ def batch_at(
     return out
 
 
+PER_STEP = (*OBS_FIELDS, "actions", "valid", "executed", "followed")
+"""The fields with a time axis [N, T, ...] (the others are per episode [N, ...])."""
+
+
+def concat(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The episodes of several demonstration sets as one (rows in order): the fields
+    every set has, per-step ones (``PER_STEP``) padded with zeros (``valid`` 0) to the
+    longest episode length."""
+    keys = [k for k in parts[0] if all(k in p for p in parts)]
+    t_max = max(p["valid"].shape[1] for p in parts)
+
+    def pad(k: str, a: np.ndarray) -> np.ndarray:
+        if k not in PER_STEP or a.shape[1] == t_max:
+            return a
+        return np.pad(a, [(0, 0), (0, t_max - a.shape[1])] + [(0, 0)] * (a.ndim - 2))
+
+    return {k: np.concatenate([pad(k, p[k]) for p in parts]) for k in keys}
+
+
 def batches(data: dict[str, np.ndarray], batch: int, window: int, seed: int, start: int = 0):
     """Endless ``batch_at`` batches from step ``start`` on."""
     step = start
@@ -200,7 +228,10 @@ def batches(data: dict[str, np.ndarray], batch: int, window: int, seed: int, sta
 
 
 def report(data: dict[str, np.ndarray], families: list[str]) -> list[dict]:
-    """Success, spatial error and length per task family (and overall)."""
+    """Success, spatial error and length per task family (and overall): ``success`` the
+    rate, ``success_pct`` it in per cent with its Wilson 95 % interval; the others means."""
+    from svm_jax.report import fmt_rate
+
     rows = []
     fams = np.array(families)
     for fam in sorted(set(families)) + ["all"]:
@@ -208,6 +239,7 @@ def report(data: dict[str, np.ndarray], families: list[str]) -> list[dict]:
         succ = data["success"][sel]
         rows.append({
             "family": fam, "episodes": int(sel.sum()), "success": float(succ.mean()),
+            "success_pct": fmt_rate(succ),
             "spatial_error_cm": float(np.mean(data["spatial_error_cm"][sel])),
             "subtasks": float(np.mean(data["subtasks"][sel] / np.maximum(data["n_subtasks"][sel], 1))),
             "length": float(data["valid"][sel].sum(1).mean()),
@@ -230,7 +262,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg: EnvConfig = get_preset(args.preset).env
     if args.no_obs:
         cfg = dataclasses.replace(cfg, obs_mode="state")
-    env = tabletop.TabletopEnv(cfg, args.split, seed=args.seed)
+    env = tabletop.TabletopEnv(cfg, args.split, seed=args.seed, role="train")
     steps = args.steps or (
         cfg.long_horizon_steps if args.split == "long_horizon" else cfg.episode_steps
     )

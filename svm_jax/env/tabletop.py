@@ -4,7 +4,8 @@
 action) -> State`` applies a 7-D end-effector action:
 
     a = (dx, dy, dz, droll, dpitch, dyaw, gripper) in [-1, 1]^7 (clipped);
-    the hand's target moves by a[:3] * MAX_DPOS metres and rotates by
+    the hand's target is the measured hand pose (``EnvConfig.control="hand"``; or the
+    previous target, "integrator") moved by a[:3] * MAX_DPOS metres and rotated by
     a[3:6] * MAX_DROT radians (world-frame rotation vector) per control step;
     gripper -1 = closed, +1 = open (finger target 0.04 * (g + 1) / 2 m).
     With ``EnvConfig.upright`` (the default) roll and pitch are not executed: the
@@ -138,8 +139,7 @@ def command(
     pitch are 0 at every step), so a cloned policy's small roll and pitch errors had
     nothing to correct them; they integrated into a tilt that no demonstration visits.
     An MLP fitted to 32 expert episodes (state input) reproduced 0 of them in closed
-    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "The tilt";
-    ``experiments/bc_divergence.py`` finds where the replays leave).
+    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "Control").
     """
     tpos = jnp.clip(target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
     tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
@@ -154,6 +154,13 @@ def rot_error(r_target: jax.Array, r: jax.Array) -> jax.Array:
     th = jnp.arccos(cos)
     w = jnp.array([e[2, 1] - e[1, 2], e[0, 2] - e[2, 0], e[1, 0] - e[0, 1]])
     return w * jnp.where(th < 1e-4, 0.5, th / (2 * jnp.sin(th) + 1e-12))
+
+
+def yaw_from_home(rot: jax.Array, home_rot: jax.Array) -> jax.Array:
+    """[] yaw of a hand rotation [3, 3] about world z relative to the home one: the angle
+    from home's first column to rot's, both projected on the table plane."""
+    h, x = home_rot[:, 0], rot[:, 0]
+    return jnp.arctan2(h[0] * x[1] - h[1] * x[0], h[0] * x[0] + h[1] * x[1])
 
 
 def _yaw_of(quat: jax.Array) -> jax.Array:
@@ -171,15 +178,24 @@ class TabletopEnv(Env):
         bank: bank_lib.Bank | None = None,
         seed: int = 0,
         tokenize: Any = None,
+        role: str = "train",
     ):
+        """Without ``bank``, the env samples ``cfg.task_bank_size`` entries from the
+        (``seed``, ``role``) streams (``bank_lib.ROLES``: train | dagger | eval)."""
         self.cfg, self.split = cfg, split
+        if role not in bank_lib.ROLES:
+            raise ValueError(f"unknown bank role {role!r}; known: {list(bank_lib.ROLES)}")
         if cfg.obs_mode not in ("full", "state"):
             raise ValueError(f"EnvConfig.obs_mode={cfg.obs_mode!r}; known: full, state")
+        if cfg.control not in ("hand", "integrator"):
+            raise ValueError(f"EnvConfig.control={cfg.control!r}; known: hand, integrator")
         self.mj_model = scene.build_model(cfg, split)
         self.mx = mjx.put_model(self.mj_model)
         self.catalogue = scene.catalogue(split)
-        self.bank = bank or bank_lib.sample_bank(cfg, split, cfg.task_bank_size, seed, tokenize)
-        self.seed, self.tokenize = seed, tokenize
+        self.bank = bank or bank_lib.sample_bank(
+            cfg, split, cfg.task_bank_size, seed, tokenize, role=role
+        )
+        self.seed, self.tokenize, self.role = seed, tokenize, role
         self.variant = self.make_variant(self.bank)
         """The env's own bank and noise (``reset`` uses it; ``reset_in`` takes another)."""
         self._index_model()
@@ -281,7 +297,7 @@ class TabletopEnv(Env):
         """(bank, Variant) of this env's split under EnvConfig ``overrides``.
 
         Bank fields (``BANK_FIELDS``: distractors, paraphrase, ...) sample a new bank of
-        the same size with the env's seed; noise fields (``NOISE_FIELDS``) become arrays.
+        the same size with the env's seed and role; noise fields (``NOISE_FIELDS``) become arrays.
         Either way a rollout compiled for this env runs the condition without
         recompiling. Other fields change the compiled program: build another env.
         """
@@ -297,7 +313,9 @@ class TabletopEnv(Env):
         bank = self.bank
         if any(getattr(self.cfg, f) != v for f, v in bank_over.items()):
             cfg = dataclasses.replace(self.cfg, **bank_over)
-            bank = bank_lib.sample_bank(cfg, self.split, len(self.bank), self.seed, self.tokenize)
+            bank = bank_lib.sample_bank(
+                cfg, self.split, len(self.bank), self.seed, self.tokenize, role=self.role
+            )
         noise = {f: v for f, v in overrides.items() if f in NOISE_FIELDS}
         return bank, self.make_variant(bank, **noise)
 
@@ -335,7 +353,8 @@ class TabletopEnv(Env):
         d = state.pipeline_state
         a = jnp.clip(action, -1.0, 1.0)
         ee = d.site_xpos[self.site]
-        tpos, trot = command(a, ep.target_pos, ep.target_rot, ee, self.cfg.upright)
+        base_pos, base_rot = self.command_base(d, ep)
+        tpos, trot = command(a, base_pos, base_rot, ee, self.cfg.upright)
         q_cmd = self._ik(d, tpos, trot)
         finger = 0.04 * (a[6] + 1.0) / 2.0
         ctrl = jnp.concatenate([q_cmd, jnp.stack([finger, finger])]).astype(d.ctrl.dtype)
@@ -362,6 +381,23 @@ class TabletopEnv(Env):
         )  # fmt: skip
 
     # ----- pieces ---------------------------------------------------------------------
+    def command_base(self, d: mjx.Data, ep: Episode) -> tuple[jax.Array, jax.Array]:
+        """The pose [3], [3, 3] an action's translation and turn are applied to.
+
+        ``control="hand"``: the measured hand, its rotation reduced to the upright one of
+        the same yaw under ``upright`` (so no tilt can accumulate); ``"integrator"``: the
+        previous commanded pose (``Episode.target_pos`` / ``target_rot``)."""
+        if self.cfg.control == "integrator":
+            return ep.target_pos, ep.target_rot
+        r = d.site_xmat[self.site].reshape(3, 3)
+        if self.cfg.upright:
+            home = jnp.asarray(self.home_rot, r.dtype)
+            yaw = yaw_from_home(r, home)
+            c, s_ = jnp.cos(yaw), jnp.sin(yaw)
+            rz = jnp.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]], r.dtype)
+            r = rz @ home
+        return d.site_xpos[self.site], r
+
     def _ik(self, d: mjx.Data, tpos: jax.Array, trot: jax.Array) -> jax.Array:
         """Damped least squares: joint targets [7] that move the grip site to the target."""
         q = d.qpos[self.arm_q]
@@ -428,10 +464,19 @@ class TabletopEnv(Env):
             "steps": ep.steps.astype(jnp.float32),
         }
 
-    def proprio(self, d: mjx.Data) -> jax.Array:
+    def proprio(self, d: mjx.Data, ep: Episode) -> jax.Array:
+        """[PROPRIO_DIM]: hand position, two rotation columns, finger opening, and the
+        controller's commanded pose relative to the hand (position / TARGET_LEASH, yaw /
+        MAX_DROT). Under ``control="hand"`` the commanded pose is the one the last step
+        set, so its offset is what the hand has not yet followed."""
+        ee = d.site_xpos[self.site]
         r = d.site_xmat[self.site].reshape(3, 3)
         width = d.qpos[self.finger_q].sum()
-        return jnp.concatenate([d.site_xpos[self.site], r[:, 0], r[:, 1], width[None]])
+        off = (ep.target_pos - ee) / TARGET_LEASH
+        home = jnp.asarray(self.home_rot, r.dtype)
+        dyaw = yaw_from_home(ep.target_rot, home) - yaw_from_home(r, home)
+        dyaw = ((dyaw + jnp.pi) % (2 * jnp.pi) - jnp.pi) / MAX_DROT
+        return jnp.concatenate([ee, r[:, 0], r[:, 1], width[None], off, dyaw[None]])
 
     def _observe(self, d: mjx.Data, ep: Episode) -> tuple[Any, Episode]:
         key, k_depth, k_box, k_drop = jax.random.split(ep.key, 4)
@@ -453,7 +498,7 @@ class TabletopEnv(Env):
         box = jnp.clip(box, 0.0, 1.0) * mask[:, None]
         yaw = _yaw_of(d.xquat[self.obj_body])
         poses = render.pairwise_poses(pos, yaw, mask)
-        obs = Obs(rgb, depth, box, mask, poses, self.proprio(d), ep.tokens, ep.token_mask)
+        obs = Obs(rgb, depth, box, mask, poses, self.proprio(d, ep), ep.tokens, ep.token_mask)
         return obs, ep
 
     def _state_vector(self, d: mjx.Data, ep: Episode, pos: jax.Array) -> jax.Array:
@@ -470,12 +515,12 @@ class TabletopEnv(Env):
             fam, jax.nn.one_hot(t.a[cur], k), jax.nn.one_hot(t.b[cur], k), t.offset[cur],
             t.row_sign[cur][None], jax.nn.one_hot(ep.current, tasks.MAX_CHAIN),
         ])  # fmt: skip
-        return jnp.concatenate([self.proprio(d), objs.reshape(-1), enc]).astype(jnp.float32)
+        return jnp.concatenate([self.proprio(d, ep), objs.reshape(-1), enc]).astype(jnp.float32)
 
 
 @functools.lru_cache(maxsize=16)
-def _cached(cfg: EnvConfig, split: str, seed: int) -> TabletopEnv:
-    return TabletopEnv(cfg, split, seed=seed)
+def _cached(cfg: EnvConfig, split: str, seed: int, role: str) -> TabletopEnv:
+    return TabletopEnv(cfg, split, seed=seed, role=role)
 
 
 def make(
@@ -483,12 +528,15 @@ def make(
     preset: str | None = "tiny",
     cfg: EnvConfig | None = None,
     seed: int = 0,
+    role: str = "train",
     **overrides: Any,
 ) -> TabletopEnv:
-    """Build the environment of a split (seen | unseen | long_horizon).
+    """Build the environment of a split (seen | unseen | long_horizon) on the task bank
+    of (``seed``, ``role``): train | dagger | eval (``bank_lib.ROLES``), disjoint draws.
 
     ``cfg`` (or the preset's env config) with ``overrides`` applied, e.g.
-    ``make("seen", distractors="high", depth_noise=0.1)``.
+    ``make("seen", distractors="high", depth_noise=0.1)``. Envs are cached by
+    (config, split, seed, role).
     """  # fmt: skip
     import dataclasses
 
@@ -501,4 +549,6 @@ def make(
     bad = sorted(set(overrides) - fields)
     if bad:
         raise ValueError(f"unknown EnvConfig field(s) {bad}")
-    return _cached(dataclasses.replace(base, **overrides), split, seed)
+    if role not in bank_lib.ROLES:
+        raise ValueError(f"unknown bank role {role!r}; known: {list(bank_lib.ROLES)}")
+    return _cached(dataclasses.replace(base, **overrides), split, seed, role)
