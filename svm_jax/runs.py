@@ -50,10 +50,10 @@ def load_policy(
     run_root: Path,
     cfg: Config,
     which: str = "latest",
-    phases: tuple[str, ...] = ("cotrl", "pretrain"),
+    phases: tuple[str, ...] = ("cotrl", "dagger", "pretrain"),
 ):
     """(graphdef, params) of the run's policy: the first of ``phases`` with a checkpoint
-    (by default after CoT-RL when it ran, else after pretraining)."""
+    (by default after CoT-RL when it ran, else after DAgger, else after pretraining)."""
     from svm_jax.checkpoint import PhaseCheckpoints
     from svm_jax.models import build
 

@@ -1,4 +1,4 @@
-"""python -m svm_jax.train: demonstrations -> text -> summarizer -> pretraining -> CoT-RL -> eval.
+"""python -m svm_jax.train: demonstrations -> text -> summarizer -> pretraining -> DAgger -> CoT-RL -> eval.
 
     python -m svm_jax.train                          # the tiny preset, a new run directory
     python -m svm_jax.train --preset paper --model.decoder transformer
@@ -24,6 +24,7 @@ A run directory holds:
   metrics.jsonl       one JSON row per logged step: {"phase", "step", ...metrics}
   tb/                 TensorBoard event files (same scalars)
   demos/              the expert demonstrations (``svm_jax.data.demos`` format)
+  dagger/round_<i>/   DAgger round i's relabelled episodes (same format; ``phase_dagger``)
   text/               tokenizer, phi (CLIP-style, HF format), the instruction encoder
   ckpt/<phase>/       orbax checkpoints: latest/ and best/
   phases/<phase>.json the one-line summary of a finished phase
@@ -60,9 +61,10 @@ from svm_jax import sharding  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.runs import TrainingError, load_policy, load_summarizer, load_text  # noqa: E402
 
-PHASES = ("demos", "text", "summarizer", "pretrain", "cotrl", "eval")
+PHASES = ("demos", "text", "summarizer", "pretrain", "dagger", "cotrl", "eval")
 HOST_PHASES = ("demos", "text", "summarizer", "eval")
-"""Phases that run on process 0 only (the others wait); pretrain and cotrl run on all."""
+"""Phases that run on process 0 only (the others wait); pretrain, dagger and cotrl run on all
+(dagger's rollouts on process 0)."""
 
 
 # --------------------------------------------------------------------------- command line
@@ -243,9 +245,12 @@ def _check_finite(phase: str, step: int, metrics: dict[str, float], ckpt_step: i
 
 
 def env_for(cfg: Config, split: str = "seen", seed: int | None = None, **overrides: Any):
+    """The training env: the run seed's "train" task bank (demonstrations, CoT-RL); the
+    eval phase draws from the "eval" bank (``evaluate.Evaluator``)."""
     from svm_jax.env import tabletop
 
-    return tabletop.make(split, cfg=cfg.env, seed=cfg.seed if seed is None else seed, **overrides)
+    seed = cfg.seed if seed is None else seed
+    return tabletop.make(split, cfg=cfg.env, seed=seed, role="train", **overrides)
 
 
 def phase_demos(run: Run, demos_from: str = "") -> dict:
@@ -441,6 +446,149 @@ def phase_pretrain(run: Run, text) -> dict:
     return {"steps": t.bc_steps, **{k: round(v, 5) for k, v in last.items()}}
 
 
+def _saved_chunks(parts: Path):
+    """(chunks saved under ``parts`` by an interrupted ``demos.generate``, the ``on_chunk``
+    that saves the next ones): a killed rollout goes on at its next chunk."""
+    parts.mkdir(parents=True, exist_ok=True)
+    done = []
+    for i in range(len(list(parts.glob("chunk_*.npz")))):
+        with np.load(parts / f"chunk_{i:04d}.npz") as z:
+            done.append({k: z[k] for k in z.files})
+
+    def on_chunk(i, chunk):
+        tmp = parts / f"chunk_{i:04d}.tmp.npz"
+        np.savez(tmp, **chunk)
+        os.replace(tmp, parts / f"chunk_{i:04d}.npz")
+
+    return done, on_chunk
+
+
+def _dagger_round(run: Run, env, act, carry0, r: int) -> None:
+    """Round r's beta-mixed, expert-labelled episodes -> run/dagger/round_<r>/."""
+    from svm_jax.data import demos
+
+    cfg, t = run.cfg, run.cfg.train
+    out = run.root / "dagger" / f"round_{r}"
+    done, on_chunk = _saved_chunks(out / "parts")
+    data = demos.generate(env, t.dagger_episodes, min(t.demo_batch, t.dagger_episodes),
+                          cfg.seed + 7919 * r, cfg.env.episode_steps, progress=False,
+                          done_chunks=done, on_chunk=on_chunk, actor=(act, carry0))  # fmt: skip
+    meta = {"split": "seen", "preset": cfg.name, "seed": cfg.seed, "round": r,
+            "beta": carry0.beta.item()}  # fmt: skip
+    demos.save(out, data, env, meta)
+    shutil.rmtree(out / "parts")
+
+
+def _round_stats(data: dict[str, np.ndarray], beta: float) -> dict[str, float]:
+    """A round's episodes: the beta-mixture's success, the policy's (the expert's) over the
+    episodes it drove (one coin per episode), and their valid steps."""
+    ran = data["followed"][:, 0] > 0
+    m = {"beta": beta, "mixture_success": float(data["success"].mean()),
+         "policy_episodes": float((~ran).sum()), "valid_steps": float(data["valid"].sum())}  # fmt: skip
+    if (~ran).any():
+        m["policy_success"] = float(data["success"][~ran].mean())
+    if ran.any():
+        m["expert_success"] = float(data["success"][ran].mean())
+    return m
+
+
+def _aggregate(run: Run, rounds: int):
+    """The demonstrations and DAgger rounds 1..rounds as one data set: (arrays, the
+    episodes' instructions, the rows to train on: the successful demonstrations (as
+    pretraining) and every relabelled episode, failed ones included, the last round)."""
+    from svm_jax.data import demos
+
+    dirs = [run.root / "demos"] + [run.root / "dagger" / f"round_{r}" for r in range(1, rounds + 1)]
+    parts, texts, among, n = [], [], [], 0
+    for i, d in enumerate(dirs):
+        data, meta = demos.load(d)
+        rows = np.flatnonzero(data["success"] > 0) if i == 0 else np.arange(len(data["success"]))
+        parts.append(data)
+        texts += meta["instructions"]
+        among.append(n + rows)
+        n += len(data["success"])
+    return demos.concat(parts), texts, np.concatenate(among), parts[-1]
+
+
+def _dagger_start(run: Run, tx, params) -> tuple[dict, int]:
+    """(params and optimizer state the phase goes on from, the refit steps already done):
+    its own latest checkpoint, or pretraining's."""
+    from svm_jax.checkpoint import PhaseCheckpoints
+
+    state = sharding.place_params({"params": params, "opt": tx.init(params)}, run.mesh)
+    for phase in ("dagger", "pretrain"):
+        ck = PhaseCheckpoints(run.root / "ckpt" / phase)
+        if ck.latest_step() is not None:
+            state, _ = ck.restore(state)
+            return state, ck.latest_step() if phase == "dagger" else 0
+    raise TrainingError(f"{run.root}: no pretrain checkpoint: run the pretrain phase first")
+
+
+def phase_dagger(run: Run, text) -> dict:
+    """DAgger (Ross et al. 2011) from the pretrained policy, ``dagger_rounds`` rounds of:
+    (1) ``dagger_episodes`` episodes on the "dagger" task bank in which the policy and the
+    expert act on every state, the expert's action executed in an episode with
+    probability beta ** round, else the policy's (``rollout.mixture``), every visited
+    state labelled with the expert's action, saved to dagger/round_<i>/ (process 0);
+    (2) ``dagger_steps`` pretraining steps on the demonstrations and rounds 1..i, the
+    pretraining optimizer continued. Metrics: "dagger" rows for the refit (steps
+    counted over rounds), a "dagger_round" row per round (the mixture's success, the
+    policy's on the episodes it drove, the aggregate's size). A killed run resumes in
+    the round it stopped in: a saved round is not rolled out again."""
+    from svm_jax import pretrain
+    from svm_jax.agent import instruction_table, policy_actor
+    from svm_jax.data import demos
+    from svm_jax.env import rollout, tabletop
+    from svm_jax.models import build
+
+    cfg, t = run.cfg, run.cfg.train
+    g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
+    tx = pretrain.make_optimizer(cfg)
+    state, done = _dagger_start(run, tx, params)
+    step = pretrain.make_bc_step(cfg, g, tx, run.mesh)
+    env = act = ex0 = table = None
+    summary: dict[str, Any] = {}
+    for r in range(1, t.dagger_rounds + 1):
+        if done >= r * t.dagger_steps:
+            continue  # a finished round (rollout and refit)
+        beta = t.dagger_beta**r
+        if run.main and not (run.root / "dagger" / f"round_{r}" / "episodes.npz").exists():
+            if env is None:  # one env, actor and compiled rollout for every round
+                env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="dagger")
+                table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
+                ex_act, ex0 = demos.expert_actor(env)
+                act = rollout.mixture(policy_actor(g, params, table)[0], ex_act)
+            _, pol0 = policy_actor(g, jax.device_put(sharding.to_host(state["params"])), table)
+            _dagger_round(run, env, act, rollout.mixture_carry(beta, pol0, ex0), r)
+            _kill_point("dagger_rollout", r)
+        sharding.barrier(f"dagger round {r}")
+        data, texts, among, last_round = _aggregate(run, r)
+        m = _round_stats(last_round, beta) | {
+            "aggregate_episodes": float(len(among)),
+            "aggregate_steps": float(data["valid"][among].sum()),
+        }
+        run.truncate("dagger_round", r - 1)
+        run.log("dagger_round", r, m)
+        if run.main:
+            print(f"[dagger] round {r}: " + json.dumps({k: round(v, 4) for k, v in m.items()}),
+                  flush=True)  # fmt: skip
+        unique = {x: j for j, x in enumerate(dict.fromkeys(texts))}
+        row_text = np.array([unique[x] for x in texts])  # episode row -> table row
+        tab = instruction_table(text, list(unique), cfg.text.max_len)
+
+        def step_fn(state, i, data=data, among=among, row_text=row_text, tab=tab):
+            host = demos.batch_at(data, t.bc_steps + i, t.bc_batch, t.bc_window, cfg.seed,
+                                  among=among)  # fmt: skip
+            host["episode"] = row_text[host["episode"]]
+            batch = pretrain.to_batch(host, tab.tokens, tab.mask)
+            p, o, mb = step(state["params"], state["opt"], sharding.global_batch(batch, run.mesh))
+            return {"params": p, "opt": o}, mb
+
+        state, last = _loop(run, "dagger", r * t.dagger_steps, state, step_fn)
+        summary = m | {k: round(v, 5) for k, v in last.items()}
+    return {"rounds": t.dagger_rounds, "steps": t.dagger_rounds * t.dagger_steps, **summary}
+
+
 def phase_cotrl(run: Run, text) -> dict:
     """CoT-RL fine-tuning: the one compiled train_step, from the pretrained policy."""
     from svm_jax.agent import instruction_table
@@ -448,7 +596,7 @@ def phase_cotrl(run: Run, text) -> dict:
 
     cfg = run.cfg
     env = env_for(cfg)
-    g, params = load_policy(run.root, cfg, phases=("pretrain",))
+    g, params = load_policy(run.root, cfg, phases=("dagger", "pretrain"))
     sg, sp = load_summarizer(run.root, cfg)
     table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
     frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
@@ -505,6 +653,8 @@ def main(argv: list[str] | None = None) -> None:
             if phase not in phases:
                 continue
             if phase == "cotrl" and cfg.train.cotrl_steps == 0:
+                continue
+            if phase == "dagger" and cfg.train.dagger_rounds == 0:
                 continue
             if phase not in ("demos", "text") and text is None:
                 text = load_text(root, cfg)

@@ -10,6 +10,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from svm_jax import config as config_lib
@@ -153,8 +154,60 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
         assert [x["policy"] for x in rows] == ["policy", "expert", "random"]
         cells = [v for x in rows for k, v in x.items() if k.endswith("success %")]
         assert len(cells) == 3 * conditions
-        assert all(re.fullmatch(r"\d+\.\d ± (\d+\.\d|nan)", c) for c in cells), cells
+        assert all(re.fullmatch(r"\d+\.\d \[\d+\.\d, \d+\.\d\]", c) for c in cells), cells
     t3 = list(csv.DictReader(open(run / "eval" / "table3.csv")))
     assert {x["decoder"].split()[0] for x in t3} == {"mamba", "transformer"}
     assert all(float(x["ms per step"]) > 0 for x in t3)
     assert "Table 4" in (run / "eval" / "tables.md").read_text()
+
+
+def test_dagger_settings_are_validated_naming_the_field():
+    tiny = config_lib.get_preset("tiny")
+    assert tiny.train.dagger_rounds == 0 and config_lib.PRESETS["paper"].train.dagger_rounds == 0
+    cfg = config_lib.apply_overrides(tiny, ["train.dagger_rounds=2", "train.dagger_beta=0.25"])
+    assert cfg.train.dagger_rounds == 2 and cfg.train.dagger_beta == 0.25
+    for item in ("train.dagger_rounds=-1", "train.dagger_beta=1.5", "train.dagger_beta=-0.1",
+                 "train.dagger_steps=0", "train.dagger_episodes=0"):  # fmt: skip
+        with pytest.raises(config_lib.ConfigError, match=item.split("=")[0].replace(".", r"\.")):
+            config_lib.apply_overrides(tiny, [item])
+    with pytest.raises(SystemExit, match=r"train\.dagger_beta"):
+        train.main(["--train.dagger_beta", "2", "--run", "/nonexistent/never-created"])
+
+
+def test_dagger_rounds_aggregate_relabelled_episodes_and_resume_after_kill_9(
+    tmp_path, prepared, cache
+):
+    """pretrain then two DAgger rounds (2 beta-mixed episodes of 8 steps each, 4 refit
+    steps a round), killed in round 2's refit: the resumed run rolls no round out again,
+    goes on at step 6, and the aggregate grew by each round's valid steps."""
+    from svm_jax.data import demos
+
+    run = _copy(prepared, tmp_path / "dag", dagger_rounds=2, dagger_episodes=2, dagger_steps=4,
+                dagger_beta=0.5, cotrl_steps=0)  # fmt: skip
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["env"]["episode_steps"] = 8  # short DAgger episodes (the demonstrations keep theirs)
+    (run / "config.json").write_text(json.dumps(cfg))
+    args = ["--resume", str(run), "--phases", "pretrain,dagger"]
+    r = _train(args, cache | {"SVM_JAX_KILL_AT": "dagger:6"})
+    assert r.returncode == -9, (r.returncode, r.stderr[-3000:])
+    saved = [run / "dagger" / f"round_{i}" / "episodes.npz" for i in (1, 2)]
+    mtimes = [f.stat().st_mtime_ns for f in saved]
+    assert [x["step"] for x in _rows(run, "dagger")] == [1, 2, 3, 4, 5, 6]
+    r = _train(args, cache)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "resumed at step 6" in r.stdout and [f.stat().st_mtime_ns for f in saved] == mtimes
+    assert [x["step"] for x in _rows(run, "dagger")] == list(range(1, 9))
+    rows = _rows(run, "dagger_round")
+    assert [x["step"] for x in rows] == [1, 2] and [x["beta"] for x in rows] == [0.5, 0.25]
+    demo, _ = demos.load(run / "demos")
+    size = [demo["valid"][demo["success"] > 0].sum()] + [x["aggregate_steps"] for x in rows]
+    for i, row in enumerate(rows):
+        data, meta = demos.load(run / "dagger" / f"round_{i + 1}")
+        assert meta["role"] == "dagger" and data["actions"].shape[:2] == (2, 8)
+        assert size[i + 1] - size[i] == data["valid"].sum() == row["valid_steps"]
+        assert row["aggregate_episodes"] == (demo["success"] > 0).sum() + 2 * (i + 1)
+        ran = data["followed"][:, 0] > 0
+        np.testing.assert_array_equal(data["executed"][ran], data["actions"][ran])
+        assert row["policy_episodes"] == (~ran).sum()
+        assert row["mixture_success"] == data["success"].mean()
+    assert json.loads((run / "phases" / "dagger.json").read_text())["steps"] == 8

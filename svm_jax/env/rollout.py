@@ -18,12 +18,23 @@ ActFn = Callable[[State, Any, jax.Array], tuple[jax.Array, Any]]
 
 class Trajectory(NamedTuple):
     """Per step, leading axes [B, T]: the observation the action was chosen from,
-    the action, the reward, and whether the episode was still running (valid)."""
+    the action (a ``Labelled`` of [B, T, ...] arrays when the actor labels), the reward,
+    and whether the episode was still running (valid)."""
 
     obs: Any
     action: jax.Array
     reward: jax.Array
     valid: jax.Array
+
+
+class Labelled(NamedTuple):
+    """An actor's output when the action it executes is not the one it records (DAgger):
+    executed [7], label [7] (what the trajectory is labelled with) and followed []
+    (1.0 where the executed action is the label's)."""
+
+    executed: jax.Array
+    label: jax.Array
+    followed: jax.Array
 
 
 def make_rollout(
@@ -40,6 +51,9 @@ def make_rollout(
     actor's own action: noise injection for imitation (DART, Laskey et al. 2017), so a
     feedback expert's labels include its corrections from states just off its path.
     A sequence of 6 stds gives each motion component its own (0 leaves it clean).
+
+    An actor that returns a ``Labelled`` action (``mixture``) has its ``executed``
+    action executed and the whole ``Labelled`` recorded.
 
     ``carry0`` is the actor's initial carry for one environment (broadcast over B);
     ``variant`` a ``tabletop.Variant`` (task bank and observation noise; None = the
@@ -58,10 +72,10 @@ def make_rollout(
         def body(c, k):
             state, carry, alive = c
             action, carry = act(state, carry, k)
-            executed = action
+            executed = action.executed if isinstance(action, Labelled) else action
             if sigma.any():
-                noise = sigma * jax.random.normal(jax.random.fold_in(k, 1), action.shape)
-                executed = jnp.clip(action + noise, -1.0, 1.0)
+                noise = sigma * jax.random.normal(jax.random.fold_in(k, 1), executed.shape)
+                executed = jnp.clip(executed + noise, -1.0, 1.0)
             nxt = env.step(state, executed)
             out = (state.obs if record_obs else None, action, nxt.reward, alive)
             frozen = jax.tree.map(
@@ -82,3 +96,45 @@ def make_rollout(
         return jax.vmap(one, in_axes=(0, None, None))(keys, carry0, variant)
 
     return run
+
+
+class MixCarry(NamedTuple):
+    """``mixture``'s carry: beta [], the episode's coin [] (< 0 until its first step
+    draws it, then in [0, 1)), the learner's and the expert's carries."""
+
+    beta: jax.Array
+    coin: jax.Array
+    learner: Any
+    expert: Any
+
+
+def mixture_carry(beta: float | jax.Array, learner0: Any, expert0: Any) -> MixCarry:
+    """``mixture``'s initial carry for one environment: beta is an input of the compiled
+    rollout, so every round of DAgger (beta_i = beta ** i) runs the same program."""
+    return MixCarry(jnp.float32(beta), jnp.float32(-1.0), learner0, expert0)
+
+
+def mixture(learner: ActFn, expert: ActFn) -> ActFn:
+    """DAgger's beta-mixture (Ross et al. 2011) as one actor: both act on every state;
+    the episode executes the expert's action with probability beta, else the learner's;
+    the expert's action is the label (``Labelled``).
+
+    The coin is tossed once per episode (at its first step, from that step's key), not
+    per step: an episode is then driven by one actor throughout, so the learner's
+    episodes are its own closed-loop rollouts (their success is the learner's) and its
+    recurrent state, previous-action input and chunk ensemble see the history it made.
+    beta = 1 executes the expert in every episode, beta = 0 the learner in every one.
+    The carry is a ``MixCarry`` (``mixture_carry``).
+    """
+
+    def act(state: State, carry: MixCarry, key: jax.Array) -> tuple[Labelled, MixCarry]:
+        k_coin, k_learner, k_expert = jax.random.split(key, 3)
+        coin = jnp.where(carry.coin < 0, jax.random.uniform(k_coin), carry.coin)
+        a_learner, c_learner = learner(state, carry.learner, k_learner)
+        a_expert, c_expert = expert(state, carry.expert, k_expert)
+        followed = (coin < carry.beta).astype(jnp.float32)
+        executed = jnp.where(followed > 0, a_expert, a_learner)
+        out = Labelled(executed, a_expert, followed)
+        return out, MixCarry(carry.beta, coin, c_learner, c_expert)
+
+    return act
