@@ -1,81 +1,81 @@
 """How many demonstrations does behaviour cloning need here, given perfect state?
 
-    python experiments/bc_state.py [--preset tiny] [--episodes 128] [--sizes 8,32,128]
-        [--eval-episodes 32] [--steps 3000] [--commanded] [--phase] [--holdout 8]
-        [--features raw|relative] [--families F1,F2] [--replay] [--six-dof] [--dart SIGMA]
-        [--chunk H] [--ensemble M] [--cache FILE]
-        [--out experiments/results]
+    python experiments/bc_state.py [--preset tiny] [--episodes 320] [--batch 64]
+        [--sizes 64,128,256] [--chunks 1,16] [--ensemble 0.1] [--dagger 2]
+        [--eval-episodes 64] [--holdout 16] [--steps 3000] [--features relative|raw]
+        [--replay | --no-replay] [--families F1,F2] [--six-dof] [--dart SIGMA]
+        [--dart-dims 0,1,2,3,4,5] [--cache FILE] [--out experiments/results]
 
 The learnability ceiling of the tabletop for behaviour cloning, without perception:
-the scripted expert runs in ``obs_mode="state"`` (proprioception, every object's
-pose, the current task's encoding: what the full policy must infer from pixels,
-boxes and text), and an MLP (3 x 256, GELU) is fitted to its actions by MSE on the
-first N successful episodes, for each N of ``--sizes``. Every MLP is then rolled out
-closed-loop on the same ``--eval-episodes`` fresh seen-split episodes; one compiled
-rollout serves all of them (the MLP's parameters are the actor's carry).
+the scripted expert runs in ``obs_mode="state"`` (proprioception with the controller's
+commanded pose, every object's pose, the current task's encoding: what the full policy
+must infer from pixels, boxes and text) and an MLP (3 x 256, GELU) is fitted to its
+actions by MSE. The defaults measure the whole table in one invocation:
 
-``--commanded`` appends the controller's commanded pose (the hand target's offset
-from the hand, over the 5 cm leash, and the target rotation's first two columns),
-which the expert steers and the observation otherwise lacks; it writes
-``bc_state_commanded_<preset>.*``.
+- for each chunk size H of ``--chunks`` (1: one action per state; H > 1: the next H
+  expert actions, run with temporal ensembling, below) and each N of ``--sizes``, an
+  MLP fitted on the first N successful expert episodes of the "train" task bank;
+- each followed by ``--dagger`` R rounds of DAgger (Ross et al. 2011; rows "N + DAgger
+  r"): the current MLP drives ``--batch`` episodes of the "dagger" bank in closed loop
+  (with its chunk ensembling), the expert labels every visited state (``Expert.act`` on
+  that state: exact, the expert has no memory), the labelled states join that size's
+  training set and the MLP is refitted from scratch on the aggregate (same steps, same
+  seed). For H > 1 the label of the visited state t is the expert's labels at the
+  visited states t .. t + H - 1 of that episode (``dagger_pairs``: the chunk the expert
+  would have produced along the path the policy actually took, the last valid step's
+  label repeated past the episode's end), the standard choice for chunked DAgger;
+- every row rolled out closed loop on the same ``--eval-episodes`` episodes of the
+  "eval" bank (``svm_jax.env.bank.ROLES``: layouts disjoint from the training ones)
+  and, with ``--replay`` (default), from the exact initial states of its first
+  ``--eval-episodes`` training episodes on the train bank (the reset keys of the
+  expert's episodes): reproduction of what it was fitted on against generalisation;
+- the expert itself on the same eval episodes (row "expert"): the reference of "of
+  expert", the row's seen success over the expert's on the same layouts;
+- where each row fails: of its failed eval episodes, the count per task family
+  (``demos.family_of`` of the bank entry) and per expert mode at the episode's last
+  step (``Expert.mode``: approach, holding, placed, push: approach, push: low, idle).
 
-``--phase`` appends the scripted expert's hidden state (the phase of its state
-machine, its primitive index, its phase timer), computed by an expert run alongside
-on the states the driver reaches (``OraclePhase``): an oracle that tells whether the
-cloned policies fail for want of the history the expert's actions depend on. It
-writes ``bc_state_phase_<preset>.*``.
+One compiled closed-loop program per chunk size serves all of it: the MLP's parameters,
+its ensemble carry and the expert/learner switch (``rollout.mixture``'s beta: 1 drives
+with the expert, 0 with the MLP, and the expert labels every state either way) are its
+inputs, and one call rolls out up to three groups of ``--batch`` episodes, each on its
+own bank (a row's eval, replay and DAgger episodes together). The expert's training
+episodes come from the same program (beta = 1) unless ``--dart`` noises them.
 
-``--dagger I`` then runs I rounds of DAgger from the largest size: the current MLP
-drives ``--batch`` new episodes while the expert labels every visited state, the
-labelled states join the training set, the MLP is refitted and evaluated.
-
-``--holdout H`` keeps the last H successful episodes out of every training set; each
+``--holdout K`` keeps the last K successful episodes out of every training set; each
 row reports the MLP's MSE on their state-action pairs beside the train MSE, which
-separates "cannot fit" from "does not generalise" (open loop, no rollout needed).
+separates "cannot fit" from "does not generalise" (open loop). ``--episodes`` must give
+the largest size + K successes; sizes with too few are skipped (and said so).
 
-``--features relative`` fits on the task-relative part of the state instead of all
-of it: proprioception, the current task's object and reference (position relative
-to the hand, sin/cos yaw, on-table), the task family, offset, row sign and chain
-position; the other objects and the identity one-hots are dropped. It is computed
-from the state vector (``relative_features``), so the same cache serves both.
+``--features relative`` (default) fits on the task-relative part of the state:
+proprioception, the current task's object and reference (position relative to the hand,
+sin/cos yaw, on-table), the task family, offset, row sign and chain position; the other
+objects and the identity one-hots are dropped (``relative_features``). ``raw`` fits on
+the whole state vector.
 
-``--replay`` also rolls each MLP out from the initial states of its own training
-episodes (the first ``--eval-episodes`` of them, repeated when there are fewer; the
-reset keys of ``generate``, so the worlds are exactly the demonstrated ones): closed-loop
-reproduction of what it was fitted on, against generalisation to new layouts. A
-``--cache`` must then come from the same ``--batch``.
+``--ensemble M``: a chunk i steps older weighs exp(M i) in the executed mean (ACT, Zhao
+et al. 2023); -1 runs each chunk open loop instead.
 
-``--six-dof`` turns ``env.upright`` off: the MLP's roll and pitch are executed, as in
-every table made before that option existed (session 10). The expert keeps the hand
-upright (its roll and pitch are 0 at every step), so its demonstrations never show a
-tilt corrected, and a cloned policy's small roll and pitch errors integrate into a tilt
-no demonstration visits (``experiments/bc_divergence.py`` traced the replays'
-divergence to it).
+``--six-dof`` turns ``env.upright`` off: the MLP's roll and pitch are executed (the
+expert keeps the hand upright, so its demonstrations never show a tilt corrected).
 
 ``--dart SIGMA`` generates the expert's episodes with N(0, SIGMA^2) noise on its
-executed motions while recording its own (clean) actions (DART, Laskey et al. 2017):
-the labels then include the expert's corrections from states off its nominal path,
-which a cloned policy visits once its own errors compound.
+executed motions (``--dart-dims`` of them) while recording its clean actions (DART,
+Laskey et al. 2017).
 
-``--chunk H`` fits the MLP to the next H expert actions from each state (action
-chunking, Zhao et al. 2023, ACT) and runs it with temporal ensembling: every step
-predicts a chunk and executes the weighted mean of the last H chunks' predictions for
-that step (``--ensemble M``, the weight exp(M i) of a chunk i steps older; -1 executes
-each chunk open loop instead). A chunk holds the expert's waits (a grasp closes for 8
-steps, a release opens for 6) and commits the hand to a motion, where a one-step policy
-must read both from a state that does not show them and its errors compound every step.
-
-``--families`` restricts the seen split to some task families (``env.families``),
-which narrows the task distribution the MLP must generalise over.
+``--families`` restricts the seen split to some task families (``env.families``).
+``--cache FILE`` keeps the expert's episodes in an npz (read when present; with
+``--replay`` it must come from the same ``--batch``, whose keys it replays).
 
 The full VLA policy sees less than this MLP (no object identities, no 3-D object
-positions, no task encoding), so its success with N demonstrations is, at best,
-about this one's. Writes ``bc_state_<preset>.md`` / ``.csv``.
+positions, no task encoding), so its success with N demonstrations is, at best, about
+this one's. Writes ``bc_state_<variant>_<preset>.md`` / ``.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import csv
 import dataclasses
 import functools
@@ -98,100 +98,122 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
-from svm_jax.evaluate import ci95  # noqa: E402
+from svm_jax.report import ci95, fmt_rate, rate_ci  # noqa: E402
 
-GEN_SEED, EVAL_SEED = 100, 999
+GEN_SEED, EVAL_KEY, DAGGER_KEY = 100, 999, 100 + 7919
+"""Roots of the episode keys (which bank entry, the reset's noise) of the expert's
+episodes, of the evaluation and of the DAgger rounds; which bank they index is the
+variant's role."""
 
-
-class CommandedStateEnv(tabletop.TabletopEnv):
-    """The state vector plus the controller's commanded pose (``--commanded``)."""
-
-    def _state_vector(self, d, ep, pos):
-        ee = d.site_xpos[self.site]
-        cmd = [
-            (ep.target_pos - ee) / tabletop.TARGET_LEASH,
-            ep.target_rot[:, 0],
-            ep.target_rot[:, 1],
-        ]
-        return jnp.concatenate([super()._state_vector(d, ep, pos), *cmd]).astype(jnp.float32)
+FIELDS = ("S", "A", "V", "success", "spatial_error_cm", "index", "mode")
+"""What a closed-loop rollout returns per episode: states S [T, D], the expert's labels
+A [T, 7], valid V [T], success, spatial error (cm), bank index, the expert's mode at the
+last step."""
 
 
-class OraclePhase:
-    """Mixin (``--phase``): the state vector plus the scripted expert's hidden state, the
-    one-hot phase of its state machine, its primitive index and its phase timer (steps /
-    60). An expert runs alongside in ``State.info["expert"]`` on whatever states the
-    driver (the expert itself or a cloned MLP) reaches, so the columns mean the same in
-    the demonstrations and in the MLP's closed loop. It answers one question: do the
-    cloned policies fail because the expert's actions depend on history that no state
-    holds? (An oracle, not a policy input a deployed robot would have.)"""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.expert = expert_lib.Expert(self)
-
-    def _with_phase(self, state, es: expert_lib.ExpertState):
-        cols = [
-            jax.nn.one_hot(es.phase, expert_lib.N_PHASES),
-            es.prim.astype(jnp.float32)[None],
-            jnp.minimum(es.timer, 60).astype(jnp.float32)[None] / 60.0,
-        ]
-        obs = jnp.concatenate([state.obs, *cols]).astype(jnp.float32)
-        return state.replace(obs=obs, info=dict(state.info, expert=es))
-
-    def reset_in(self, variant, rng):
-        return self._with_phase(super().reset_in(variant, rng), expert_lib.init())
-
-    def step(self, state, action):
-        _, es = self.expert.act(state, state.info["expert"])  # its next phase, from state
-        return self._with_phase(super().step(state, action), es)
-
-
+# ----- episode keys ----------------------------------------------------------------------
 def chunk_keys(i: int, batch: int) -> jax.Array:
-    """The episode keys [batch] of ``generate``'s chunk i."""
+    """The keys [batch] of the expert episodes' chunk i."""
     return jax.random.split(jax.random.PRNGKey(GEN_SEED + i), batch)
 
 
 def episode_keys(episodes: int, batch: int) -> jax.Array:
-    """The keys [episodes] that ``generate(..., episodes, batch, ...)`` rolled out."""
+    """The keys [episodes] of the expert's episodes (chunks of ``batch``)."""
     return jnp.concatenate([chunk_keys(i, batch) for i in range(-(-episodes // batch))])[:episodes]
 
 
-def generate(env: tabletop.TabletopEnv, episodes: int, batch: int, steps: int, noise=0.0) -> dict:
-    """Expert episodes in state mode: S [N, T, D], A [N, T, 7], V [N, T], success [N].
-    ``noise``: std of the executed actions' DART noise, a float or one per motion
-    component (``rollout.make_rollout``)."""
-    act, carry0 = demos.expert_actor(env)
-    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=True, action_noise=noise))
-    out: dict[str, list] = {"S": [], "A": [], "V": [], "success": []}
-    t0 = time.time()
-    for i in range(-(-episodes // batch)):
-        final, traj = run(chunk_keys(i, batch), carry0)
-        for k, v in (("S", traj.obs), ("A", traj.action), ("V", traj.valid)):
-            out[k].append(np.asarray(v))
-        out["success"].append(np.asarray(final.metrics["success"]))
-        print(f"  expert {(i + 1) * batch}/{episodes}: {time.time() - t0:.0f} s", flush=True)
-    return {k: np.concatenate(v)[:episodes] for k, v in out.items()}
+def dagger_keys(r: int, batch: int) -> jax.Array:
+    """The keys [batch] of DAgger round r (the same for every size and chunk size)."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(DAGGER_KEY), r), batch)
 
 
-def cached_episodes(env, cache: str, episodes: int, batch: int, steps: int, noise=0.0) -> dict:
-    """``generate``'s episodes, read from the npz ``cache`` when it exists (its states must
-    have this env's width) and written there after generating otherwise."""
+# ----- the closed loop -------------------------------------------------------------------
+def chunk_actor(params: dict, obs: jax.Array, carry: tuple, ensemble: float) -> tuple:
+    """One control step of an MLP whose outputs [h * 7] are the actions of the next h
+    steps: the action itself for h = 1, else ``agent.ensemble_step`` (temporal
+    ensembling with weight ``ensemble``; < 0 open loop). ``carry`` =
+    ``agent.ensemble_carry(h)``. Returns (action [7], carry)."""
+    pred = mlp_action(params, obs).reshape(-1, 7)
+    if pred.shape[0] == 1:
+        return pred[0], carry
+    return agent.ensemble_step(pred, carry, ensemble)
+
+
+def make_closed_loop(env, h: int, ensemble: float, feats, steps: int, noise=0.0):
+    """jit(run(keys [G, B], variants [G], params, beta) -> {FIELDS: [G, B, ...]}).
+
+    ``rollout.mixture`` of the MLP (chunk size h, its ensemble carry started fresh) and
+    the expert: beta = 1 drives with the expert, 0 with the MLP; the expert labels every
+    state either way (A). Group g rolls out keys[g] on variants[g]'s bank (the variants
+    stacked on a leading axis); ``noise``: DART noise on the executed motions."""
+    ex = expert_lib.Expert(env)
+
+    def learner(state, carry, key):
+        del key
+        params, chunks = carry
+        a, chunks = chunk_actor(params, feats(state.obs), chunks, ensemble)
+        return a, (params, chunks)
+
+    act = rollout.mixture(learner, ex.act)
+    roll = rollout.make_rollout(env, act, steps, record_obs=True, action_noise=noise)
+
+    def group(keys, variant, carry0):
+        final, traj = roll(keys, carry0, variant)
+        mode = jax.vmap(lambda s: ex.mode(ex.view(s)))(final)
+        m = final.metrics
+        vals = (traj.obs, traj.action.label, traj.valid, m["success"], m["spatial_error_cm"],
+                final.info["ep"].index, mode)  # fmt: skip
+        return dict(zip(FIELDS, vals, strict=True))
+
+    def run(keys, variants, params, beta):
+        learner0 = (params, agent.ensemble_carry(h))
+        carry0 = rollout.mixture_carry(beta, learner0, expert_lib.init())
+        return jax.vmap(group, in_axes=(0, 0, None))(keys, variants, carry0)
+
+    return jax.jit(run)
+
+
+def roll(run, jobs: list, params: dict, beta: float, width: int, groups: int) -> list[dict]:
+    """Every job (keys [n], variant) rolled out by ``run`` (``make_closed_loop``'s), packed
+    into calls of ``groups`` x ``width`` episodes (a job's keys cut into slots of
+    ``width``, the last padded with its own keys; empty slots repeat the first one) so
+    that every call has one shape. Returns one {FIELDS: numpy [n, ...]} per job."""
+    slots = []  # (job, keys [width], real episodes)
+    for j, (keys, _) in enumerate(jobs):
+        for s in range(0, len(keys), width):
+            part = keys[s : s + width]
+            slots.append((j, part[np.arange(width) % len(part)], len(part)))
+    parts: list[list[dict]] = [[] for _ in jobs]
+    for c in range(0, len(slots), groups):
+        call = slots[c : c + groups]
+        call += [call[0]] * (groups - len(call))
+        variants = jax.tree.map(lambda *v: jnp.stack(v), *(jobs[j][1] for j, _, _ in call))
+        out = run(jnp.stack([k for _, k, _ in call]), variants, params, jnp.float32(beta))
+        out = {f: np.asarray(v) for f, v in out.items()}
+        for g, (j, _, n) in enumerate(call[: len(slots) - c]):
+            parts[j].append({f: v[g, :n] for f, v in out.items()})
+    return [{f: np.concatenate([p[f] for p in ps]) for f in FIELDS} for ps in parts]
+
+
+def cached_episodes(cache: str, dim: int, make) -> dict:
+    """The expert's episodes: read from the npz ``cache`` when it exists (its states must
+    be ``dim`` wide), else ``make()``, written to ``cache`` when one is named."""
     path = Path(cache) if cache else None
     if path and path.exists():
         with np.load(path) as z:
             data = {k: z[k] for k in z.files}
         print(f"expert episodes from {path}", flush=True)
-        dim = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1]
         if data["S"].shape[-1] != dim:
             raise SystemExit(f"{path} holds {data['S'].shape[-1]}-D states, this env's are "
-                             f"{dim}-D (made with other --commanded / --phase?)")  # fmt: skip
+                             f"{dim}-D (made before the state layout changed?)")  # fmt: skip
         return data
-    data = generate(env, episodes, batch, steps, noise)
+    data = make()
     if path:
         np.savez(path, **data)
     return data
 
 
+# ----- the MLP ---------------------------------------------------------------------------
 def mlp_init(key: jax.Array, sizes: list[int]) -> list[tuple[jax.Array, jax.Array]]:
     keys = jax.random.split(key, len(sizes) - 1)
     return [
@@ -207,6 +229,51 @@ def mlp(layers: list, x: jax.Array) -> jax.Array:
     return x @ w + b
 
 
+def init_params(seed: int, d_in: int, d_out: int) -> dict:
+    """An unfitted MLP [d_in] -> [d_out] with identity normalisation (the shapes ``fit``
+    returns: what the expert's rollouts carry as the unused learner)."""
+    net = mlp_init(jax.random.PRNGKey(seed), [d_in, 256, 256, 256, d_out])
+    return {"net": net, "mu": jnp.zeros(d_in, jnp.float32), "sd": jnp.ones(d_in, jnp.float32)}
+
+
+def mlp_action(params: dict, obs: jax.Array) -> jax.Array:
+    """The fitted MLP's action for a state vector (normalised as in training), in [-1, 1]."""
+    return jnp.clip(mlp(params["net"], (obs - params["mu"]) / params["sd"]), -1.0, 1.0)
+
+
+_ADAM = optax.adam(1e-3)
+
+
+@jax.jit
+def _fit_steps(net, opt, x, y, idx, mu, sd):
+    """Adam steps on the MSE over batches x[idx[i]], y[idx[i]]: one scan, one compile per
+    data shape. Returns (net, last batch's MSE)."""
+
+    def update(c, j):
+        net, opt = c
+        loss = lambda p: jnp.mean((mlp(p, (x[j] - mu) / sd) - y[j]) ** 2)
+        value, grads = jax.value_and_grad(loss)(net)
+        updates, opt = _ADAM.update(grads, opt)
+        return (optax.apply_updates(net, updates), opt), value
+
+    (net, _), values = jax.lax.scan(update, (net, opt), idx)
+    return net, values[-1]
+
+
+def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, float, int]:
+    """The MLP fitted on (x, y) pairs (batches of 512 drawn with numpy's rng from seed):
+    (params, final batch MSE, pairs). The arrays are zero-padded to a power of two (never
+    drawn), so growing DAgger sets share a few compiles."""
+    mu, sd = x.mean(0), x.std(0) + 1e-3
+    params = init_params(seed, x.shape[1], y.shape[1])
+    n = len(x)
+    pad = lambda a: np.concatenate([a, np.zeros((2 ** math.ceil(math.log2(n)) - n, *a.shape[1:]), a.dtype)])  # fmt: skip
+    idx = np.random.default_rng(seed).integers(0, n, (steps, 512))
+    net, value = _fit_steps(params["net"], _ADAM.init(params["net"]), pad(x), pad(y), idx, mu, sd)
+    return {"net": net, "mu": jnp.asarray(mu), "sd": jnp.asarray(sd)}, float(value), n
+
+
+# ----- training pairs --------------------------------------------------------------------
 def demo_pairs(data: dict, n: int, holdout: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(states, actions) of the valid steps of the first n successful episodes, the last
     ``holdout`` successful episodes excluded (see ``holdout_pairs``)."""
@@ -240,25 +307,26 @@ def chunk_actions(actions: np.ndarray, valid: np.ndarray, h: int) -> np.ndarray:
     return out.reshape(n, t, h * a)
 
 
-def chunk_actor(params: dict, obs: jax.Array, carry: tuple, ensemble: float) -> tuple:
-    """One control step of an MLP whose outputs [h * 7] are the actions of the next h
-    steps: the action itself for h = 1, else ``agent.ensemble_step`` (temporal
-    ensembling with weight ``ensemble``; < 0 open loop). ``carry`` =
-    ``agent.ensemble_carry(h)``. Returns (action [7], carry)."""
-    pred = mlp_action(params, obs).reshape(-1, 7)
-    if pred.shape[0] == 1:
-        return pred[0], carry
-    return agent.ensemble_step(pred, carry, ensemble)
+def dagger_pairs(ep: dict, h: int) -> tuple[np.ndarray, np.ndarray]:
+    """(visited states [M, D], chunk labels [M, h * 7]) of closed-loop episodes ep labelled
+    by the expert (S [E, T, D], A [E, T, 7] the expert's action at each visited state,
+    V [E, T]): the label of the visited state t is the expert's labels at the visited
+    states t .. t + h - 1 of its episode (``chunk_actions``: the last valid one repeated
+    past the episode's end)."""
+    keep = ep["V"] > 0
+    return ep["S"][keep], chunk_actions(ep["A"], ep["V"], h)[keep]
 
 
 def relative_features(s, k: int):
     """The task-relative features of state vectors s [..., D] (layout of
-    ``TabletopEnv._state_vector`` for a catalogue of k objects, the ``--commanded``
-    columns kept at the end): proprio, the current task's object and reference (position
-    relative to the hand, sin/cos yaw, on-table), family, offset, row sign, chain slot."""
+    ``TabletopEnv._state_vector`` for a catalogue of k objects): proprio (PROPRIO_DIM
+    columns, the commanded pose included), the current task's object and reference
+    (position relative to the hand, sin/cos yaw, on-table), family, offset, row sign,
+    chain slot."""
     xp = jnp if isinstance(s, jax.Array) else np
-    base = tabletop.PROPRIO_DIM + 6 * k
-    objs = s[..., tabletop.PROPRIO_DIM : base].reshape(*s.shape[:-1], k, 6)
+    p = config_lib.PROPRIO_DIM
+    base = p + 6 * k
+    objs = s[..., p:base].reshape(*s.shape[:-1], k, 6)
     ee = s[..., :3]
 
     def pick(one_hot):
@@ -269,268 +337,271 @@ def relative_features(s, k: int):
     a = pick(s[..., base + 5 : base + 5 + k])
     b = pick(s[..., base + 5 + k : base + 5 + 2 * k])
     rest = [s[..., base : base + 5], s[..., base + 5 + 2 * k :]]
-    return xp.concatenate([s[..., : tabletop.PROPRIO_DIM], *a, *b, *rest], -1)
+    return xp.concatenate([s[..., :p], *a, *b, *rest], -1)
 
 
-def mlp_action(params: dict, obs: jax.Array) -> jax.Array:
-    """The fitted MLP's action for a state vector (normalised as in training), in [-1, 1]."""
-    return jnp.clip(mlp(params["net"], (obs - params["mu"]) / params["sd"]), -1.0, 1.0)
+# ----- the report ------------------------------------------------------------------------
+def counts(names: list[str]) -> str:
+    """How often each name occurs, most frequent first (ties by name): "push 3, inside 1";
+    "-" for none."""
+    c = sorted(collections.Counter(names).items(), key=lambda kv: (-kv[1], kv[0]))
+    return ", ".join(f"{k} {v}" for k, v in c) or "-"
 
 
-_ADAM = optax.adam(1e-3)
+def failures(ep: dict, specs: list) -> tuple[str, str]:
+    """(by family, by mode) of the failed episodes of ep (success, index into the bank
+    whose ``specs`` they drew, the expert's mode at the last step): ``counts`` strings."""
+    fail = np.asarray(ep["success"]) <= 0
+    fams = [demos.family_of(specs[int(i)]) for i in np.asarray(ep["index"])[fail]]
+    modes = [expert_lib.MODES[int(m)] for m in np.asarray(ep["mode"])[fail]]
+    return counts(fams), counts(modes)
 
 
-@jax.jit
-def _fit_steps(net, opt, x, y, idx, mu, sd):
-    """Adam steps on the MSE over batches x[idx[i]], y[idx[i]]: one scan, one compile per
-    data shape. Returns (net, last batch's MSE)."""
-
-    def update(c, j):
-        net, opt = c
-        loss = lambda p: jnp.mean((mlp(p, (x[j] - mu) / sd) - y[j]) ** 2)
-        value, grads = jax.value_and_grad(loss)(net)
-        updates, opt = _ADAM.update(grads, opt)
-        return (optax.apply_updates(net, updates), opt), value
-
-    (net, _), values = jax.lax.scan(update, (net, opt), idx)
-    return net, values[-1]
+def pct(r: tuple[float, float, float]) -> list[float]:
+    """(rate, lo, hi) in per cent, one decimal."""
+    return [round(100 * v, 1) for v in r]
 
 
-def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, float, int]:
-    """The MLP fitted on (x, y) pairs (batches of 512 drawn with numpy's rng from seed):
-    (params, final batch MSE, pairs)."""
-    mu, sd = x.mean(0), x.std(0) + 1e-3
-    net = mlp_init(jax.random.PRNGKey(seed), [x.shape[1], 256, 256, 256, y.shape[1]])
-    idx = np.random.default_rng(seed).integers(0, len(x), (steps, 512))
-    net, value = _fit_steps(net, _ADAM.init(net), x, y, idx, mu, sd)
-    return {"net": net, "mu": jnp.asarray(mu), "sd": jnp.asarray(sd)}, float(value), len(x)
+def make_row(label: dict, ev: dict, rep: dict | None, fit_out: tuple, held: tuple, specs) -> dict:
+    """One CSV row: ``label`` (chunk, demos, dagger), then the fit's MSEs, the eval
+    episodes' success and failures, the replay's success."""
+    mse, pairs, held_first, held_chunk = fit_out[1], fit_out[2], *held
+    s, r = pct(rate_ci(ev["success"])), pct(rate_ci(rep["success"]) if rep else (math.nan,) * 3)
+    e = ci95(ev["spatial_error_cm"])
+    fam, mode = failures(ev, specs)
+    return {**label, "pairs": pairs, "train_mse": round(mse, 4), "heldout_mse": round(held_first, 4),
+            "heldout_chunk_mse": round(held_chunk, 4),
+            "success": s[0], "success_lo": s[1], "success_hi": s[2],
+            "replay_success": r[0], "replay_lo": r[1], "replay_hi": r[2],
+            "replay_episodes": len(rep["success"]) if rep else 0,
+            "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
+            "failures_by_family": fam, "failures_by_mode": mode}  # fmt: skip
 
 
-def make_dagger_rollout(env: tabletop.TabletopEnv, steps: int, feats=lambda s: s):
-    """jit(run(keys [E], params) -> (states [E, T, D], expert labels [E, T, 7], valid [E, T])):
-    the MLP drives, the expert's state machine runs alongside on the same states and
-    labels every step with the action it would take (DAgger, Ross et al. 2011)."""
-    ex = expert_lib.Expert(env)
-
-    def one(key, params):
-        state = env.reset_in(env.variant, key)
-
-        def body(c, _):
-            state, es, alive = c
-            label, es = ex.act(state, es)
-            nxt = env.step(state, mlp_action(params, feats(state.obs)))
-            return (nxt, es, alive * (1.0 - nxt.done)), (state.obs, label, alive)
-
-        _, out = jax.lax.scan(body, (state, expert_lib.init(), jnp.ones(())), None, steps)
-        return out
-
-    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+def _cell(v) -> str:
+    """A table cell: "-" for an empty or nan value."""
+    return "-" if v == "" or (isinstance(v, float) and math.isnan(v)) else str(v)
 
 
-def main() -> None:
+def table(rows: list[dict], replay: bool) -> list[str]:
+    """The Markdown table of the rows (the expert's first: "of expert" divides by it)."""
+    ref = rows[0]["success"]
+    cols = ["chunk", "demos", "DAgger rounds", "state-action pairs", "train MSE", "held-out MSE",
+            "seen success % [95 %]", *(["replay success % [95 %]"] if replay else []),
+            "of expert %", "failures by family", "failures by mode"]  # fmt: skip
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        rep = f"{r['replay_success']} [{r['replay_lo']}, {r['replay_hi']}]"
+        vals = [*(_cell(r[k]) for k in ("chunk", "demos", "dagger", "pairs", "train_mse",
+                                        "heldout_mse")),
+                f"{r['success']} [{r['success_lo']}, {r['success_hi']}]",
+                *([rep if r["replay_episodes"] else "-"] if replay else []),
+                _cell(round(100 * r["success"] / ref, 1) if ref > 0 else math.nan),
+                r["failures_by_family"], r["failures_by_mode"]]  # fmt: skip
+        out.append("| " + " | ".join(vals) + " |")
+    return out
+
+
+def variant_name(args) -> str:
+    """The file stem's variant: features, families, options off their defaults, chunks,
+    DAgger rounds, DART."""
+    parts = [args.features, *filter(None, args.families.split(","))]
+    parts += [] if args.replay else ["noreplay"]
+    parts += ["sixdof"] if args.six_dof else []
+    parts.append("chunks" + "-".join(str(h) for h in args.chunks))
+    if any(h > 1 for h in args.chunks) and args.ensemble != 0.1:
+        parts.append("open" if args.ensemble < 0 else f"m{args.ensemble:g}".replace(".", "p"))
+    parts += [f"dagger{args.dagger}"] if args.dagger else []
+    if args.dart:
+        parts.append(f"dart{args.dart:g}".replace(".", "p"))
+        parts += (
+            ["dims" + args.dart_dims.replace(",", "")] if args.dart_dims != "0,1,2,3,4,5" else []
+        )
+    return "_".join(parts)
+
+
+def header_lines(args, data: dict, steps: int, held: int) -> list[str]:
+    """The table's description under the provenance header."""
+    ens = ("each chunk open loop, a new one every H steps" if args.ensemble < 0 else
+           f"temporal ensembling of the last H chunks, weight exp({args.ensemble:g} i) i steps older")  # fmt: skip
+    dart = f" with DART noise {args.dart:g} on motions {args.dart_dims}" if args.dart else ""
+    return [
+        f'- expert: {len(data["success"])} episodes of the "train" bank in state mode{dart}, '
+        f"success {fmt_rate(data['success'])} % [Wilson 95 %]; a size N trains on the first N "
+        f"successful ones, the last {args.holdout} are held out ({held} pairs: held-out MSE, "
+        "over a chunk's first action; the whole chunk's in the CSV)",
+        f"- MLP 3 x 256 GELU on {args.features} features, {args.steps} Adam steps (batch 512, "
+        f"lr 1e-3) per row, refitted from scratch; chunk H > 1 predicts the next H expert "
+        f"actions, executed by {ens}; train MSE: the last batch's, over the whole chunk",
+        f"- DAgger round r: the previous row's MLP drives {args.batch} episodes of the "
+        '"dagger" bank in closed loop, the expert labels every visited state (a chunk\'s '
+        "label at visited state t: the expert's labels at t .. t + H - 1 of that episode), "
+        "the labelled states join the size's training set",
+        f"- seen success: the same {args.eval_episodes} episodes ({steps} steps) of the "
+        '"eval" bank (no training layout) for every row, mean actions; replay: the row\'s '
+        f"first min(N, {args.eval_episodes}) training episodes from their initial states on "
+        "the train bank; of expert: seen success over the expert's on the same layouts",
+        "- failures (of the seen episodes): count per task family, and per expert mode at the "
+        "episode's last step (`Expert.mode`)",
+        "",
+    ]
+
+
+# ----- main ------------------------------------------------------------------------------
+def parse(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--episodes", type=int, default=128, help="expert episodes generated")
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--sizes", default="8,32,128", help="successful episodes per MLP")
-    ap.add_argument("--eval-episodes", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
-    ap.add_argument("--commanded", action="store_true", help="add the commanded pose")
-    ap.add_argument("--phase", action="store_true",
-                    help="add the expert's hidden state (an oracle: see OraclePhase)")  # fmt: skip
-    ap.add_argument(
-        "--dagger",
-        type=int,
-        default=0,
-        help="DAgger iterations after the last size (--batch episodes each)",
-    )
-    ap.add_argument(
-        "--holdout", type=int, default=8, help="successful episodes held out for a test MSE"
-    )
-    ap.add_argument("--features", choices=("raw", "relative"), default="raw")
-    ap.add_argument(
-        "--dart",
-        type=float,
-        default=0.0,
-        help="std of noise on the expert's executed motions (labels stay clean)",
-    )
-    ap.add_argument("--six-dof", action="store_true",
-                    help="env.upright off: roll and pitch executed (the world before it existed)")  # fmt: skip
-    ap.add_argument("--dart-dims", default="0,1,2,3,4,5",
-                    help="the motion components --dart noises (3, 4 = roll, pitch)")  # fmt: skip
-    ap.add_argument("--replay", action="store_true", help="also roll out on the training episodes")
-    ap.add_argument("--chunk", type=int, default=1,
-                    help="actions per prediction: the MLP fits the next H expert actions")  # fmt: skip
+    ap.add_argument("--episodes", type=int, default=320, help="expert episodes generated")
+    ap.add_argument("--batch", type=int, default=64,
+                    help="episodes per rollout group (and per DAgger round)")  # fmt: skip
+    ap.add_argument("--sizes", default="64,128,256", help="successful episodes per MLP")
+    ap.add_argument("--chunks", default="1,16", help="actions per prediction, one set of rows each")
     ap.add_argument("--ensemble", type=float, default=0.1,
                     help="temporal-ensembling weight m of chunks (ACT); -1 runs each chunk open loop")  # fmt: skip
+    ap.add_argument("--dagger", type=int, default=2, help="DAgger rounds after every size")
+    ap.add_argument("--eval-episodes", type=int, default=64)
+    ap.add_argument("--holdout", type=int, default=16,
+                    help="successful episodes held out for a test MSE")  # fmt: skip
+    ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
+    ap.add_argument("--features", choices=("raw", "relative"), default="relative")
+    ap.add_argument("--replay", action=argparse.BooleanOptionalAction, default=True,
+                    help="also roll out from the training episodes' initial states")  # fmt: skip
     ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
+    ap.add_argument("--six-dof", action="store_true",
+                    help="env.upright off: roll and pitch executed")  # fmt: skip
+    ap.add_argument("--dart", type=float, default=0.0,
+                    help="std of noise on the expert's executed motions (labels stay clean)")  # fmt: skip
+    ap.add_argument("--dart-dims", default="0,1,2,3,4,5",
+                    help="the motion components --dart noises (3, 4 = roll, pitch)")  # fmt: skip
     ap.add_argument("--cache", default="", help="npz of generated episodes (read if present)")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results"))
-    args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",")]
-    if args.chunk < 1 or (args.chunk > 1 and args.dagger):
-        raise SystemExit("bc_state: --chunk must be >= 1, and 1 with --dagger (one label a state)")
+    args = ap.parse_args(argv)
+    args.sizes = [int(s) for s in args.sizes.split(",")]
+    args.chunks = [int(h) for h in args.chunks.split(",")]
+    if min(args.chunks) < 1 or args.dagger < 0:
+        raise SystemExit("bc_state: --chunks must be >= 1 and --dagger >= 0")
+    return args
 
+
+def n_groups(args) -> int:
+    """Rollout groups per call: a row's eval, replay (``--replay``) and DAgger episodes."""
+    return 1 + args.replay + (args.dagger > 0)
+
+
+def expert_row(ev: dict, specs: list) -> dict:
+    """The reference row: the expert on the eval episodes."""
+    s, e = pct(rate_ci(ev["success"])), ci95(ev["spatial_error_cm"])
+    fam, mode = failures(ev, specs)
+    nan = math.nan
+    return {"chunk": "", "demos": "expert", "dagger": "", "pairs": "", "train_mse": nan,
+            "heldout_mse": nan, "heldout_chunk_mse": nan,
+            "success": s[0], "success_lo": s[1], "success_hi": s[2],
+            "replay_success": nan, "replay_lo": nan, "replay_hi": nan, "replay_episodes": 0,
+            "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
+            "failures_by_family": fam, "failures_by_mode": mode, "seconds": 0}  # fmt: skip
+
+
+def size_rows(args, h: int, n: int, chunked: dict, run, jobs: dict, feats, specs) -> list[dict]:
+    """The rows of chunk size h, size n: the MLP on the first n successful episodes, then
+    after each DAgger round. ``jobs``: (keys, variant) of "eval", "replay", "dagger" r (a
+    function of r); one ``roll`` call per row serves its eval, replay and next round."""
+    x, y = demo_pairs(chunked, n, args.holdout)
+    xh, yh = holdout_pairs(chunked, args.holdout)
+    rows, t0 = [], time.time()
+    fitted = fit(feats(x), y, args.steps, seed=0)
+    for r in range(args.dagger + 1):
+        want = [jobs["eval"], *([jobs["replay"]] if args.replay else [])]
+        want += [jobs["dagger"](r + 1)] if r < args.dagger else []
+        outs = roll(run, want, fitted[0], 0.0, args.batch, n_groups(args))
+        err = (np.asarray(mlp_action(fitted[0], feats(xh))) - yh) ** 2 if len(xh) else np.full((1, 7), np.nan)  # fmt: skip
+        held = (float(np.mean(err[:, :7])), float(np.mean(err)))
+        rep = outs[1] if args.replay else None
+        row = make_row({"chunk": h, "demos": n, "dagger": r}, outs[0], rep, fitted, held, specs)
+        rows.append({**row, "seconds": round(time.time() - t0)})
+        print(rows[-1], flush=True)
+        if r < args.dagger:  # aggregate the round's labelled states, refit from scratch
+            t0 = time.time()
+            dx, dy = dagger_pairs(outs[-1], h)
+            x, y = np.concatenate([x, dx]), np.concatenate([y, dy])
+            fitted = fit(feats(x), y, args.steps, seed=0)
+    return rows
+
+
+def main(argv=None) -> None:
+    args = parse(argv)
     cfg = dataclasses.replace(
         config_lib.get_preset(args.preset).env,
-        obs_mode="state",
-        families=args.families,
-        upright=not args.six_dof,
-    )
-    base = CommandedStateEnv if args.commanded else tabletop.TabletopEnv
-    env_cls = type("StateEnv", (OraclePhase, base), {}) if args.phase else base
-    env = env_cls(cfg, "seen", seed=0)
-    steps = env.cfg.episode_steps
+        obs_mode="state", families=args.families, upright=not args.six_dof,
+    )  # fmt: skip
+    env = tabletop.TabletopEnv(cfg, "seen", seed=0, role="train")  # demos and their replay
+    banks = {r: tabletop.TabletopEnv(cfg, "seen", seed=0, role=r) for r in ("eval", "dagger")}
+    steps, k = env.cfg.episode_steps, len(env.catalogue)
+    relative = functools.partial(relative_features, k=k)
+    feats = relative if args.features == "relative" else (lambda s: s)
+    d_feat = feats(np.zeros((1, env.state_obs_size), np.float32)).shape[-1]
+    runs = {h: make_closed_loop(env, h, args.ensemble, feats, steps) for h in args.chunks}
+    h0 = args.chunks[0]
+    unfitted = init_params(0, d_feat, 7 * h0)  # the expert drives: the learner's shapes only
+    expert_roll = lambda run, jobs: roll(run, jobs, unfitted, 1.0, args.batch, n_groups(args))
+
+    # the expert's training episodes (with --dart: their own compile, noised)
     dims = sorted({int(i) for i in args.dart_dims.split(",")})
     if not set(dims) <= set(range(6)):
         raise SystemExit(f"bc_state: --dart-dims {args.dart_dims}: motion components are 0-5")
     noise = np.zeros(6, np.float32)
     noise[dims] = args.dart
-    data = cached_episodes(env, args.cache, args.episodes, args.batch, steps, noise)
-    chunked = dict(data, A=chunk_actions(data["A"], data["V"], args.chunk))
-    expert = ci95(data["success"])
+    gen = make_closed_loop(env, h0, args.ensemble, feats, steps, noise) if args.dart else runs[h0]
+    all_keys = episode_keys(args.episodes, args.batch)
+    t0 = time.time()
+    make = lambda: expert_roll(gen, [(all_keys, env.variant)])[0]
+    data = cached_episodes(args.cache, env.state_obs_size, make)
+    print(f"expert: {fmt_rate(data['success'])} % of {len(data['success'])} train-bank "
+          f"episodes ({time.time() - t0:.0f} s)", flush=True)  # fmt: skip
     n_ok = int(data["success"].sum()) - args.holdout
-    if dropped := [n for n in sizes if n > n_ok]:
+    if dropped := [n for n in args.sizes if n > n_ok]:
         print(f"sizes {dropped} skipped: {n_ok} successful episodes besides the "
               f"{args.holdout} held out", flush=True)  # fmt: skip
-    sizes = [n for n in sizes if n <= n_ok] or [n_ok]
+    sizes = [n for n in args.sizes if n <= n_ok] or [n_ok]
 
-    relative = functools.partial(relative_features, k=len(env.catalogue))
-    feats = relative if args.features == "relative" else (lambda s: s)
-
-    def act(state, carry, key):
-        del key
-        params, chunks = carry
-        a, chunks = chunk_actor(params, feats(state.obs), chunks, args.ensemble)
-        return a, (params, chunks)
-
-    run = jax.jit(rollout.make_rollout(env, act, steps, record_obs=False))
-    keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), args.eval_episodes)
-    rows = []
-
-    xh, yh = holdout_pairs(chunked, args.holdout)
-    xh = feats(xh)
-
-    all_keys = episode_keys(len(data["success"]), args.batch)
-
-    def replay(params, n):
-        """Success over the first min(n, E) training episodes, rolled out from their own
-        initial states (keys cycled to E so the compiled rollout is shared)."""
-        ok = np.flatnonzero(data["success"] > 0)
-        train = ok[: max(len(ok) - args.holdout, 0)][:n][: args.eval_episodes]
-        final, _ = run(
-            all_keys[np.resize(train, args.eval_episodes)],
-            (params, agent.ensemble_carry(args.chunk)),
-        )
-        return ci95(np.asarray(final.metrics["success"])[: len(train)])
-
-    def evaluate(params, mse, pairs, label, n=0):
-        t0 = time.time()
-        final, _ = run(keys, (params, agent.ensemble_carry(args.chunk)))
-        m = {k: np.asarray(v) for k, v in final.metrics.items()}
-        s, e = ci95(m["success"]), ci95(m["spatial_error_cm"])
-        r = replay(params, n) if args.replay and n else (math.nan, math.nan)
-        err = (np.asarray(mlp_action(params, xh)) - yh) ** 2 if len(xh) else np.full((1, 7), np.nan)
-        held, held_chunk = float(np.mean(err[:, :7])), float(np.mean(err))
-        rows.append({"demos": label, "pairs": pairs, "train_mse": round(mse, 4),
-                     "heldout_mse": round(held, 4), "heldout_chunk_mse": round(held_chunk, 4),
-                     "success": round(100 * s[0], 1), "success_ci": round(100 * s[1], 1),
-                     "spatial_error_cm": round(e[0], 1), "spatial_error_ci": round(e[1], 1),
-                     "replay_success": round(100 * r[0], 1), "replay_success_ci": round(100 * r[1], 1),
-                     "seconds": round(time.time() - t0)})  # fmt: skip
-        print(rows[-1], flush=True)
-
-    for n in sizes:
-        x, y = demo_pairs(chunked, n, args.holdout)
-        evaluate(*fit(feats(x), y, args.steps, seed=0), str(n), n)
-    if args.dagger:
-        dagger = make_dagger_rollout(env, steps, feats)
-        x, y = demo_pairs(data, sizes[-1], args.holdout)
-        params, _, _ = fit(feats(x), y, args.steps, seed=0)
-        for it in range(1, args.dagger + 1):
-            round_key = jax.random.fold_in(jax.random.PRNGKey(GEN_SEED + 7919), it)
-            labelled = dagger(jax.random.split(round_key, args.batch), params)
-            s_, l_, v_ = (np.asarray(a) for a in labelled)
-            x, y = np.concatenate([x, s_[v_ > 0]]), np.concatenate([y, l_[v_ > 0]])
-            params, mse, pairs = fit(feats(x), y, args.steps, seed=0)
-            evaluate(params, mse, pairs, f"{sizes[-1]} + DAgger {it} x {args.batch}")
-
+    specs = banks["eval"].bank.specs
+    eval_keys = jax.random.split(jax.random.PRNGKey(EVAL_KEY), args.eval_episodes)
+    jobs = {"eval": (eval_keys, banks["eval"].variant)}
+    rows = [expert_row(expert_roll(runs[h0], [jobs["eval"]])[0], specs)]
+    print(rows[-1], flush=True)
+    ok = np.flatnonzero(data["success"] > 0)
+    jobs["dagger"] = lambda r: (dagger_keys(r, args.batch), banks["dagger"].variant)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    variant = (
-        ("commanded_" if args.commanded else "")
-        + ("phase_" if args.phase else "")
-        + ("relative_" if args.features == "relative" else "")
-    )
-    variant += "".join(f"{f}_" for f in filter(None, args.families.split(",")))
-    variant += "replay_" if args.replay else ""
-    variant += "sixdof_" if args.six_dof else ""
-    if args.chunk > 1:
-        variant += f"chunk{args.chunk}_" + (
-            "open_" if args.ensemble < 0 else f"m{args.ensemble:g}_".replace(".", "p")
-        )
-    variant += f"dart{args.dart:g}_".replace(".", "p") if args.dart else ""
-    if args.dart and args.dart_dims != "0,1,2,3,4,5":
-        variant += "dims" + args.dart_dims.replace(",", "") + "_"
-    stem = out / f"bc_state_{variant}{args.preset}"
-    with open(f"{stem}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    lines = [
-        provenance.header(
-            f"Behaviour cloning from perfect state{' + commanded pose' if args.commanded else ''}"
-            f"{' + the expert phase (oracle)' if args.phase else ''}"
-            f"{', task-relative features' if args.features == 'relative' else ''}"
-            f"{f', families {args.families}' if args.families else ''}"
-            f"{', six-DoF control (env.upright off)' if args.six_dof else ''}, preset {args.preset}",
-            args.preset,
-        ),
-        f"- expert: {args.episodes} seen-split episodes in state mode"
-        f"{f' with DART noise {args.dart:g} on its executed motions' if args.dart else ''}"
-        f"{f' (components {args.dart_dims})' if args.dart and args.dart_dims != '0,1,2,3,4,5' else ''}"
-        ", success "
-        f"{100 * expert[0]:.1f} ± {100 * expert[1]:.1f} %; an MLP (3 x 256) per row, fitted by "
-        f"MSE ({args.steps} Adam steps, batch 512) on the first N successful episodes",
-        *(
-            [
-                f"- action chunks: each MLP predicts the next {args.chunk} expert actions; "
-                + (
-                    f"each chunk runs open loop, a new one every {args.chunk} steps"
-                    if args.ensemble < 0
-                    else f"temporal ensembling of the last {args.chunk} chunks (weight exp("
-                    f"{args.ensemble:g} i), i steps older)"
-                )
-                + "; train MSE is over the whole chunk, held-out MSE over its first action "
-                "(the chunk's own in the CSV)"
-            ]
-            if args.chunk > 1
-            else []
-        ),
-        f"- evaluation: the same {args.eval_episodes} fresh seen episodes ({steps} steps) for "
-        "every row, mean actions; cells are mean ± 95 % (1.96 standard errors over episodes)",
-        f"- held-out MSE: on the {args.holdout} successful episodes after all training sets "
-        f"({len(xh)} pairs); their action variance (7 dims pooled) is "
-        f"{float(np.var(yh)) if len(yh) else math.nan:.3f}",
-        "",
-        *(
-            [
-                f"- replay: each MLP rolled out from the initial states of its first "
-                f"{args.eval_episodes} (or fewer) training episodes"
-            ]
-            if args.replay
-            else []
-        ),
-        "",
-        "| demonstrations | state-action pairs | train MSE | held-out MSE | seen success % | spatial error cm |"
-        + (" training episodes replayed: success % |" if args.replay else ""),
-        "|---|---|---|---|---|---|" + ("---|" if args.replay else ""),
-    ]
-    for r in rows:
-        lines.append(f"| {r['demos']} | {r['pairs']} | {r['train_mse']} | {r['heldout_mse']} | {r['success']} ± "
-                     f"{r['success_ci']} | {r['spatial_error_cm']} ± {r['spatial_error_ci']} |"
-                     + (f" {r['replay_success']} ± {r['replay_success_ci']} |" if args.replay else ""))  # fmt: skip
-    Path(f"{stem}.md").write_text("\n".join(lines) + "\n")
+    stem = out / f"bc_state_{variant_name(args)}_{args.preset}"
+    title = f"Behaviour cloning from perfect state: demonstrations, chunks, DAgger; preset {args.preset}"
+    n_held = len(holdout_pairs(data, args.holdout)[0])
+
+    def write(rows: list[dict], done: bool) -> None:
+        """The md + csv of the rows so far (rewritten after every size: a run cut off
+        keeps what it measured, and says so)."""
+        with open(f"{stem}.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        head = provenance.header(title, args.preset).rstrip("\n")
+        state = [] if done else ["- incomplete: the run had not finished when this was written"]
+        lines = [
+            head,
+            "",
+            *state,
+            *header_lines(args, data, steps, n_held),
+            *table(rows, args.replay),
+        ]
+        Path(f"{stem}.md").write_text("\n".join(lines) + "\n")
+
+    for h in args.chunks:
+        chunked = dict(data, A=chunk_actions(data["A"], data["V"], h))
+        for n in sizes:
+            train = ok[: max(len(ok) - args.holdout, 0)][:n][: args.eval_episodes]
+            jobs["replay"] = (all_keys[train], env.variant)
+            rows += size_rows(args, h, n, chunked, runs[h], jobs, feats, specs)
+            write(rows, done=False)
+    write(rows, done=True)
     print(f"wrote {stem}.md / .csv")
 
 

@@ -1,7 +1,8 @@
 #!/bin/bash
 # The GPU measurements the issues ask for, in three parts that fit one 10-minute
 # device call each: bash experiments/gpu_batch.sh 1|2|3
-#   1: the scripted expert at scale (seen 512 episodes, long-horizon 256 chains)
+#   1: the scripted expert at scale per family (seen 512 episodes, long-horizon 256 chains),
+#      both controllers (CONTROLS=integrator for the default one only)
 #   2: bench env (physics, physics + render) at batch 64 / 512 / 2048; bench train_step tiny
 #   3: bench train_step on the paper preset (the one-GPU baseline of issue 8)
 #   4: the tiny ablation sweep (Table 2) from a carried run directory: also carry runs/tiny-noprev
@@ -9,9 +10,13 @@
 #   5: CoT-RL's CLIPScore rise (issue 4) from a carried pretrained run: also carry runs/tiny-cot-gpu
 #      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run);
 #      KEYS=32 for more evaluation keys (each seed's line gives the paired interval over them)
-#   6: behaviour cloning from perfect state at scale (issue 5): 512 expert episodes, MLPs on
-#      100 / 200 / 400 of them, upright control (the default), 64 new seen episodes each;
-#      one-step MLPs, then MLPs on 16-action chunks (--chunk 16)
+#   6: the behaviour-cloning-from-state table (issue 5) in one call: 320 expert episodes of the
+#      train bank; state MLPs, one-step and on 16-action chunks, fitted on 64 / 128 / 256 of
+#      them, each then 2 DAgger rounds of 64 dagger-bank episodes; every row's seen success on
+#      64 eval-bank layouts, the replay of 64 of its training episodes, "of expert" (the
+#      expert's row on the same layouts) and its failures per task family and expert mode.
+#      The expert's episodes are cached in /tmp: a call cut off by the limit, repeated at
+#      once on the warm machine, skips them. bc_state.py's defaults are this table (on CPU: hours)
 #   7: the tiny VLA trained at GPU scale (issue 5): 256 demonstrations, 3000 BC steps of 32
 #      whole episodes, no CoT-RL, 64 seen evaluation episodes; CHUNK=16 (default) or 1 for
 #      model.action_chunk. The run directory (runs/gpu7-c$CHUNK, ignored) stays on the warm
@@ -37,8 +42,8 @@ git log -1 --oneline 2>/dev/null
 part=$1
 run() { local t=$1; shift; echo "=== $* (limit $t s)"; local s=$(date +%s); timeout $t "$@" 2>&1 | grep -v "warp"; echo "=== rc ${PIPESTATUS[0]} wall $(( $(date +%s) - s )) s"; }
 if [ "$part" = 1 ]; then
-  run 280 python3 -m svm_jax.data.demos --split seen --episodes 512 --batch 512 --no-obs --seed 1
-  run 280 python3 -m svm_jax.data.demos --split long_horizon --episodes 256 --batch 256 --no-obs --seed 1
+  run 580 python3 experiments/expert_table.py --seen 512 --long 256 --batch 256 --seed 1 \
+    --controls ${CONTROLS:-integrator,hand} --out "${OUT:-experiments/results}/expert_tiny_gpu"
 fi
 if [ "$part" = 2 ]; then
   run 250 python3 -m svm_jax.bench env --batch 64,512,2048 --modes state,full
@@ -62,13 +67,10 @@ if [ "$part" = 5 ]; then
     cotrl.advantage=group cotrl.lr=1e-4 ${EXTRA:-}
 fi
 if [ "$part" = 6 ]; then
-  # one set of 512 episodes (cached on the device for the second run), one-step MLPs and
-  # MLPs on 16-action chunks with temporal ensembling
-  run 330 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
-    --sizes 100,200,400 --holdout 30 --eval-episodes 64 --cache /tmp/bc512.npz --out "${OUT:-experiments/results}"
-  run 250 python3 experiments/bc_state.py --episodes 512 --batch 128 --features relative \
-    --sizes 100,200,400 --holdout 30 --eval-episodes 64 --cache /tmp/bc512.npz --chunk 16 \
-    --out "${OUT:-experiments/results}"
+  # every rollout call is 3 groups x 64 episodes (a row's eval, replay and next DAgger round)
+  run 590 python3 experiments/bc_state.py --episodes 320 --batch 64 --sizes 64,128,256 \
+    --chunks 1,16 --dagger 2 --replay --features relative --eval-episodes 64 --holdout 16 \
+    --cache /tmp/bc320.npz --out "${OUT:-experiments/results}"
 fi
 if [ "$part" = 7 ]; then
   c=${CHUNK:-16}; r=runs/gpu7-c$c; other=$(ls -d runs/gpu7-c*/demos 2>/dev/null | head -1)

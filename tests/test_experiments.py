@@ -112,7 +112,7 @@ def test_robustness_writes_tables_csv_and_plot_under_out(tmp_path, monkeypatch):
     assert sorted(p.name for p in run.iterdir()) == []  # nothing written into the run
     md = (out / "robustness_myrun.md").read_text()
     for needle in ("### Table 4: robustness", "### Table 5: canonical vs paraphrased",
-                   "| expert | 75.0 ± ", "- command: `python experiments/robustness.py --run"):  # fmt: skip
+                   "| expert | 75.0 [", "- command: `python experiments/robustness.py --run"):  # fmt: skip
         assert needle in md
     rows = list(csv.DictReader((out / "robustness_myrun.csv").open()))
     conds = sorted({r["condition"] for r in rows})
@@ -121,6 +121,9 @@ def test_robustness_writes_tables_csv_and_plot_under_out(tmp_path, monkeypatch):
     assert len(rows) == 18 and {r["table"] for r in rows} == {"4", "5"}
     pol = [r for r in rows if r["policy"] == "policy"]
     assert all(float(r["success_pct"]) == 25.0 and r["episodes"] == "4" for r in pol)
+    lo, hi = (float(pol[0][f"success_pct_{e}"]) for e in ("lo", "hi"))
+    assert 0.0 < lo < 25.0 < hi < 100.0  # the Wilson interval of 1/4, asymmetric
+    assert "| random | 0.0 [0.0, " in md  # 0/4 still has an upper bound
 
 
 def test_bc_state_fits_and_refuses_too_few_successful_episodes():
@@ -149,7 +152,7 @@ def test_bc_state_fits_and_refuses_too_few_successful_episodes():
 
 
 def test_bc_state_action_chunks_and_their_execution():
-    """``--chunk``: the targets are the next H actions (the last valid one repeated past
+    """``--chunks``: the targets are the next H actions (the last valid one repeated past
     the episode's end), and the MLP's chunk is executed by ``agent.ensemble_step``
     (tests/test_agent.py checks both of its modes)."""
     import jax.numpy as jnp
@@ -178,43 +181,6 @@ def test_bc_state_action_chunks_and_their_execution():
     np.testing.assert_allclose(act, chunk[1], rtol=1e-6)  # open loop: the chunk, not the input
 
 
-@pytest.mark.slow
-def test_bc_state_oracle_phase_columns_follow_the_driving_expert():
-    """``--phase``: the expert run alongside in the env reports, at every step, the phase,
-    primitive and timer of the expert that drives (the same states, the same machine)."""
-    import dataclasses
-
-    import jax
-
-    from svm_jax import config as config_lib
-    from svm_jax.env import expert as expert_lib
-    from svm_jax.env import tabletop
-
-    bc = _script("bc_state")
-    cfg = dataclasses.replace(config_lib.get_preset("tiny").env, obs_mode="state")
-    env = type("StateEnv", (bc.OraclePhase, tabletop.TabletopEnv), {})(cfg, "seen", seed=0)
-    ex = expert_lib.Expert(env)
-
-    def run(key):
-        def body(c, _):
-            state, es = c
-            onehot = state.obs[-2 - expert_lib.N_PHASES : -2]
-            seen = (onehot.argmax(), state.obs[-2], state.obs[-1] * 60.0)
-            a, es_next = ex.act(state, es)
-            return (env.step(state, a), es_next), (seen, (es.phase, es.prim, es.timer))
-
-        _, out = jax.lax.scan(body, (env.reset(key), expert_lib.init()), None, 60)
-        return out
-
-    (phase, prim, timer), (want_phase, want_prim, want_timer) = jax.jit(jax.vmap(run))(
-        jax.random.split(jax.random.PRNGKey(3), 2)
-    )
-    np.testing.assert_array_equal(phase, want_phase)
-    np.testing.assert_array_equal(prim, want_prim)
-    np.testing.assert_allclose(timer, np.minimum(want_timer, 60), atol=1e-4)
-    assert int(np.max(want_phase)) >= 1  # the machine moved on within 60 steps
-
-
 def test_cotrl_clipscore_slope_matches_scipy_linregress():
     from scipy import stats
 
@@ -230,8 +196,10 @@ def test_cotrl_clipscore_slope_matches_scipy_linregress():
 def test_bc_state_relative_features_pick_the_task_objects():
     import jax.numpy as jnp
 
+    from svm_jax.config import PROPRIO_DIM
+
     bc = _script("bc_state")
-    k, p = 3, 10  # objects, proprio columns (tabletop.PROPRIO_DIM)
+    k, p = 3, PROPRIO_DIM  # objects, proprio columns (the commanded pose included)
     proprio = np.arange(p, dtype=np.float32)  # the hand at (0, 1, 2)
     objs = np.arange(k * 6, dtype=np.float32).reshape(k, 6) + 100.0
     fam, a, b = np.eye(5)[3], np.eye(k)[2], np.eye(k)[0]
@@ -243,7 +211,78 @@ def test_bc_state_relative_features_pick_the_task_objects():
     )  # fmt: skip
     np.testing.assert_array_equal(bc.relative_features(s, k), want)
     batch = np.stack([s, s])[None]  # [1, 2, D]: leading axes kept, numpy and jax agree
-    np.testing.assert_array_equal(bc.relative_features(batch, k), np.broadcast_to(want, (1, 2, 30)))
+    np.testing.assert_array_equal(
+        bc.relative_features(batch, k), np.broadcast_to(want, (1, 2, len(want)))
+    )
     np.testing.assert_allclose(
         bc.relative_features(jnp.asarray(batch), k), bc.relative_features(batch, k)
     )
+
+
+def test_bc_state_dagger_chunk_labels_are_the_windowed_expert_labels():
+    """A labelled closed-loop episode's pairs: every valid visited state, labelled with the
+    expert's labels at the visited states t .. t + H - 1 of its own episode (the last
+    valid one repeated past its end); invalid steps (after the episode ended) dropped."""
+    bc = _script("bc_state")
+    rng = np.random.default_rng(0)
+    e, t, d, h = 3, 6, 4, 3
+    ep = {"S": rng.normal(size=(e, t, d)), "A": rng.normal(size=(e, t, 7)),
+          "V": np.array([[1, 1, 1, 1, 1, 1], [1, 1, 1, 0, 0, 0], [1, 0, 0, 0, 0, 0.0]])}  # fmt: skip
+    x, y = bc.dagger_pairs(ep, h)
+    want_x, want_y = [], []
+    for i in range(e):
+        n = int(ep["V"][i].sum())
+        for s in range(n):
+            want_x.append(ep["S"][i, s])
+            want_y.append(np.concatenate([ep["A"][i, min(s + j, n - 1)] for j in range(h)]))
+    np.testing.assert_array_equal(x, np.stack(want_x))
+    np.testing.assert_array_equal(y, np.stack(want_y))
+    x1, y1 = bc.dagger_pairs(ep, 1)  # one-step: the label itself
+    np.testing.assert_array_equal(y1, ep["A"][ep["V"] > 0])
+    assert len(x) == len(x1) == 6 + 3 + 1
+
+
+def test_bc_state_failure_summary_counts_families_and_modes():
+    from types import SimpleNamespace
+
+    from svm_jax.env import expert as expert_lib
+    from svm_jax.env.spec import ChainSpec
+
+    bc = _script("bc_state")
+    specs = [SimpleNamespace(family="push"), SimpleNamespace(family="inside"),
+             ChainSpec(tasks=()), SimpleNamespace(family="stack")]  # fmt: skip
+    modes = {m: i for i, m in enumerate(expert_lib.MODES)}
+    ep = {"success": np.array([0, 0, 1, 0, 0, 0, 1.0]),
+          "index": np.array([0, 0, 3, 1, 2, 0, 1]),
+          "mode": np.array([modes["push: low"], modes["push: approach"], modes["idle"],
+                            modes["holding"], modes["approach"], modes["push: low"], 0])}  # fmt: skip
+    fam, mode = bc.failures(ep, specs)
+    assert fam == "push 3, inside 1, long_horizon 1"  # most frequent first, ties by name
+    assert mode == "push: low 2, approach 1, holding 1, push: approach 1"
+    assert bc.failures({k: v[[2, 6]] for k, v in ep.items()}, specs) == ("-", "-")
+
+
+def test_bc_state_roll_packs_jobs_into_calls_of_one_shape():
+    """``roll`` cuts every job into slots of ``width`` episodes, packs them ``groups`` to a
+    call (every call [groups, width]) and gives each job its own episodes back, in order."""
+    import jax.numpy as jnp
+
+    bc = _script("bc_state")
+    shapes = []
+
+    def run(keys, variants, params, beta):  # a fake rollout: fields from keys and variant
+        shapes.append(keys.shape)
+        g, w, _ = keys.shape  # [groups, width, 2] PRNG keys
+        val = keys[..., 0].astype(jnp.float32) + 1000.0 * variants[:, None]
+        out = {f: val for f in bc.FIELDS}
+        return out | {"S": jnp.broadcast_to(val[..., None, None], (g, w, 2, 3))}
+
+    keys = lambda lo, n: jnp.stack([jnp.arange(lo, lo + n), jnp.zeros(n, jnp.int32)], 1)
+    jobs = [(keys(0, 5), jnp.float32(1)), (keys(100, 2), jnp.float32(2)),
+            (keys(200, 3), jnp.float32(3))]  # fmt: skip
+    outs = bc.roll(run, jobs, None, 0.0, width=3, groups=2)
+    assert shapes == [(2, 3, 2), (2, 3, 2)]  # 4 slots (5 = 3 + 2, 2, 3) in 2 calls
+    for (k, v), out in zip(jobs, outs, strict=True):
+        want = np.asarray(k[:, 0], np.float32) + 1000.0 * float(v)
+        np.testing.assert_array_equal(out["success"], want)
+        assert out["S"].shape == (len(k), 2, 3)
