@@ -174,6 +174,7 @@ def test_dagger_settings_are_validated_naming_the_field():
         train.main(["--train.dagger_beta", "2", "--run", "/nonexistent/never-created"])
 
 
+@pytest.mark.slow  # one rendering-rollout compile and two refits: ~4 min on 2 cores
 def test_dagger_rounds_aggregate_relabelled_episodes_and_resume_after_kill_9(
     tmp_path, prepared, cache
 ):
