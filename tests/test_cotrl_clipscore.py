@@ -16,7 +16,7 @@ tiny-preset run trained here with the preset's own sizes (32 expert demonstratio
 150 BC steps), then the benchmark's measurement on seed 0 with the current defaults
 (no entropy bonus), over 16 evaluation keys. The same measurement on a copy of such a
 run, this CPU: +0.105 ± 0.050 with six-DoF control, +0.101 ± 0.076 with upright control
-(95 %, paired over the 16 keys; BUILD_NOTES, items 5 and 6). With 4 keys the paired
+(95 %, paired over the 16 keys; BUILD_NOTES, "CoT-RL's CLIPScore rise"). With 4 keys the paired
 interval was ± 0.14, wide enough that a freshly trained run read +0.019 and failed.
 """
 
