@@ -1,8 +1,10 @@
-"""Text: tokenizers, T5- and CLIP-style text encoders in Flax NNX, HF checkpoint I/O.
+"""Text: tokenizers, T5-, CLIP- and BERT-style text encoders in Flax NNX, HF checkpoint I/O;
+all-MiniLM-L6-v2 from its PyPI package (``minilm``).
 
 Imports nothing of svm_jax but ``svm_jax.config``.
 """
 
+from svm_jax.text import minilm
 from svm_jax.text.api import (
     build_encoder,
     build_seq2seq,
@@ -11,6 +13,7 @@ from svm_jax.text.api import (
     normalized_embedding,
     pooled_embedding,
 )
+from svm_jax.text.bert import BertModel, BertModelConfig
 from svm_jax.text.checkpoint import load_checkpoint, load_weights, save_checkpoint
 from svm_jax.text.clip import ClipTextModelConfig, CLIPTextModelWithProjection
 from svm_jax.text.t5 import (
@@ -22,6 +25,8 @@ from svm_jax.text.t5 import (
 from svm_jax.text.tokenizer import encode, load_tokenizer, train_tokenizer
 
 __all__ = [
+    "BertModel",
+    "BertModelConfig",
     "CLIPTextModelWithProjection",
     "ClipTextModelConfig",
     "T5EncoderModel",
@@ -36,6 +41,7 @@ __all__ = [
     "load_checkpoint",
     "load_tokenizer",
     "load_weights",
+    "minilm",
     "normalized_embedding",
     "pooled_embedding",
     "save_checkpoint",

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from svm_jax.config import TextConfig
+from svm_jax.text import minilm
 from svm_jax.text.checkpoint import load_checkpoint
 from svm_jax.text.clip import ClipTextModelConfig, CLIPTextModelWithProjection
 from svm_jax.text.t5 import (
@@ -23,19 +24,23 @@ from svm_jax.text.t5 import (
     greedy_decode,
 )
 
-ENCODER_KINDS = ("t5", "clip")
+ENCODER_KINDS = ("t5", "clip", "minilm")
 
 
 def build_encoder(cfg: TextConfig, kind: str | None = None, *, rngs: nnx.Rngs) -> nnx.Module:
-    """A text encoder: from ``cfg.t5_dir`` / ``cfg.clip_dir`` when set, else random.
+    """A text encoder: from ``cfg.t5_dir`` / ``cfg.clip_dir`` when set, else random;
+    "minilm" is always the pretrained all-MiniLM-L6-v2 from its PyPI package.
 
     Args:
-      cfg: the text section of the config.
-      kind: "t5" (T5EncoderModel) | "clip" (CLIPTextModelWithProjection);
-        None = ``cfg.encoder``.
+      cfg: the text section of the config (for "minilm" only ``dtype`` is read:
+        the sizes are the checkpoint's).
+      kind: "t5" (T5EncoderModel) | "clip" (CLIPTextModelWithProjection) |
+        "minilm" (BertModel, ``minilm.load_model``); None = ``cfg.encoder``.
       rngs: initialisation keys of a random encoder (unused when loading).
     """
     kind = kind or cfg.encoder
+    if kind == "minilm":
+        return minilm.load_model(dtype=cfg.dtype)
     if kind == "t5":
         if cfg.t5_dir:
             return load_checkpoint(cfg.t5_dir, "T5EncoderModel", cfg.dtype)
@@ -74,14 +79,16 @@ def pooled_embedding(
     graphdef: nnx.GraphDef, state: nnx.State, ids: jax.Array, mask: jax.Array
 ) -> jax.Array:
     """One vector per text: CLIP's projected end-token state [N, projection_dim], or
-    T5's masked mean of token states [N, d_model]. Unnormalised."""
+    T5's / BERT's masked mean of token states [N, d_model] (for all-MiniLM-L6-v2,
+    sentence-transformers' mean pooling). Unnormalised."""
     return nnx.merge(graphdef, state).pool(ids, mask)
 
 
 def normalized_embedding(
     graphdef: nnx.GraphDef, state: nnx.State, ids: jax.Array, mask: jax.Array
 ) -> jax.Array:
-    """``pooled_embedding`` scaled to unit L2 norm: [N, d_proj] (cosine = dot product)."""
+    """``pooled_embedding`` scaled to unit L2 norm: [N, d_proj] (cosine = dot product);
+    for all-MiniLM-L6-v2, its sentence embedding (sentence-transformers' ``Normalize``)."""
     e = pooled_embedding(graphdef, state, ids, mask)
     return e / jnp.maximum(jnp.linalg.norm(e, axis=-1, keepdims=True), 1e-8)
 

@@ -27,6 +27,7 @@ from flax import nnx
 from safetensors import safe_open
 from safetensors.numpy import save_file
 
+from svm_jax.text.bert import BertModel, BertModelConfig
 from svm_jax.text.clip import ClipTextModelConfig, CLIPTextModelWithProjection
 from svm_jax.text.t5 import T5EncoderModel, T5ForConditionalGeneration, T5ModelConfig
 
@@ -47,6 +48,7 @@ IGNORED: dict[str, list[str]] = {
         r"^visual_projection\.",
         r"^logit_scale$",
     ],
+    "BertModel": [r"^embeddings\.position_ids$", r"^embeddings\.token_type_ids$"],
 }
 """Checkpoint names Hugging Face skips when loading each architecture."""
 
@@ -193,7 +195,7 @@ def load_weights(module: nnx.Module, path: str | os.PathLike) -> nnx.Module:
 
 ARCHITECTURES = {
     cls.hf_architecture: cls
-    for cls in (T5EncoderModel, T5ForConditionalGeneration, CLIPTextModelWithProjection)
+    for cls in (T5EncoderModel, T5ForConditionalGeneration, CLIPTextModelWithProjection, BertModel)
 }
 
 
@@ -203,6 +205,8 @@ def _pick_architecture(hf: Mapping[str, Any], architecture: str | None) -> str:
     model_type = hf.get("model_type")
     if model_type in ("clip", "clip_text_model"):
         return "CLIPTextModelWithProjection"
+    if model_type == "bert":
+        return "BertModel"
     if model_type == "t5":
         names = hf.get("architectures") or ["T5ForConditionalGeneration"]
         return "T5EncoderModel" if names[0] == "T5EncoderModel" else "T5ForConditionalGeneration"
@@ -213,6 +217,8 @@ def model_config(hf: Mapping[str, Any], architecture: str, dtype: str = "float32
     """The module config for ``architecture`` from a ``config.json`` dict."""
     if architecture.startswith("CLIP"):
         return ClipTextModelConfig.from_hf(hf, dtype=dtype)
+    if architecture == "BertModel":
+        return BertModelConfig.from_hf(hf, dtype=dtype)
     return T5ModelConfig.from_hf(hf, dtype=dtype)
 
 
@@ -224,8 +230,8 @@ def load_checkpoint(
     Args:
       path: directory with config.json and model.safetensors.
       architecture: one of ``ARCHITECTURES`` (T5EncoderModel,
-        T5ForConditionalGeneration, CLIPTextModelWithProjection); None = from
-        config.json. A T5ForConditionalGeneration checkpoint loads as
+        T5ForConditionalGeneration, CLIPTextModelWithProjection, BertModel);
+        None = from config.json. A T5ForConditionalGeneration checkpoint loads as
         T5EncoderModel too (its decoder is ignored), and a full CLIPModel as
         CLIPTextModelWithProjection.
       dtype: compute dtype of the module.
