@@ -27,7 +27,8 @@ Push, by the hand's place in the object's push frame (u from the object toward i
 reference): low behind the object and near its push line, stroke toward the target
 (the stroke's aim slides back to the line-up point behind the object as the hand
 drifts sideways: a continuous back-off); otherwise rise, move to 5 cm behind the
-object's rear at clearance height and descend there; rise once the object is within
+object's rear at clearance height (3-5 cm where the hand's reach, ``HAND_LO`` /
+``HAND_HI``, allows less) and descend there; rise once the object is within
 1.5 cm of its push target.
 
 Every waypoint is reached with a proportional step saturated by the vector norm
@@ -58,6 +59,9 @@ CLEAR_Z = 0.12
 FINGER_REACH = 0.045
 """Distance from the grip centre to an open finger pad's centre."""
 OPEN_WIDTH = 0.08
+HAND_LO = np.array([0.31, -0.31], np.float32)
+HAND_HI = np.array([0.72, 0.31], np.float32)
+"""The xy box the hand reaches at clearance height (the push's descent point stays in it)."""
 ROUND, SQUARE, LONG = 0, 1, 2
 _SYM = {"cube": SQUARE, "brick": LONG, "spoon": LONG, "plate": SQUARE, "bowl": SQUARE}
 SPOON_HEAD_WIDTH = 0.028
@@ -210,13 +214,17 @@ class Expert:
         box = jnp.min(jnp.where(dl > 0, hi, lo) / dl)
         return jnp.where(self.sym[obj] == ROUND, self.env.geom.half_w[obj], box)
 
-    def _grasp_yaw(self, obj, v: ExpertView) -> jax.Array:
+    def _grasp_yaw(self, obj, v: ExpertView, tgt, ref, onto) -> jax.Array:
         """Hand yaw (relative to home) that closes the fingers across the object.
 
         Among the grasps the object's symmetry allows (1 for long objects, 2 for square,
         6 for round 12-sided prisms, closed on two faces) take the one whose open fingers
-        land farthest from the neighbours, with a preference for the hand's current yaw;
-        a mug is never closed across its handle. A deterministic function of the state.
+        land farthest from the neighbours, both where the object is picked up and where
+        it is released at its target xy ``tgt`` (the hand does not turn while carrying:
+        fingers opening across a row, a cube's neighbour 1 cm away, push it), with a
+        preference for the hand's current yaw; a mug is never closed across its handle.
+        ``onto``: the object goes on or into ``ref``, which then is no neighbour at the
+        target. A deterministic function of the state.
         """
         sym, pos, yaw = self.sym[obj], v.pos, v.yaw
         want = yaw[obj] + jnp.where(sym == LONG, jnp.pi / 2, 0.0) - self.home_axis_yaw
@@ -230,10 +238,18 @@ class Expert:
         axis_yaw = cand + self.home_axis_yaw
         axis = jnp.stack([jnp.cos(axis_yaw), jnp.sin(axis_yaw)], -1)  # [6, 2]
         fingers = pos[obj, :2] + axis[:, None, :] * jnp.array([[FINGER_REACH], [-FINGER_REACH]])
-        gap = jnp.linalg.norm(fingers[:, :, None, :] - pos[None, None, :, :2], axis=-1)
-        gap = gap - self.env.geom.half_w[None, None, :]
-        others = v.on_table & (jnp.arange(pos.shape[0]) != obj)
-        clear = jnp.min(jnp.where(others[None, None, :], gap, 1.0), axis=(1, 2))
+        at_tgt = tgt + axis[:, None, :] * jnp.array([[FINGER_REACH], [-FINGER_REACH]])
+        k = jnp.arange(pos.shape[0])
+        others = v.on_table & (k != obj)
+
+        def clearance(f, near):  # fingers f [6, 2, 2]: the least gap to an object of near
+            gap = jnp.linalg.norm(f[:, :, None, :] - pos[None, None, :, :2], axis=-1)
+            gap = gap - self.env.geom.half_w[None, None, :]
+            return jnp.min(jnp.where(near[None, None, :], gap, 1.0), axis=(1, 2))
+
+        clear = jnp.minimum(
+            clearance(fingers, others), clearance(at_tgt, others & ~(onto & (k == ref)))
+        )
         turn = jnp.abs(_wrap(cand - v.hand_yaw, 2 * jnp.pi))
         score = jnp.minimum(clear, 0.05) - 0.02 * turn
         across_handle = jnp.abs(_wrap(axis_yaw - yaw[obj], jnp.pi)) < 0.8
@@ -249,12 +265,27 @@ class Expert:
         """[] bool: the object sits between the pads and the fingers are closed on it."""
         # loose about where the object hangs: a spoon held by its head swings 30-60 deg
         # about it, its centre up to 6 cm below and 2-3 cm aside of where it rests in the
-        # pads; the fingers' opening (closed on it, not past it) is what tells
+        # pads; the fingers' opening (closed on it, not past it) is what tells. Off the
+        # table and hanging under the hand (a spoon swinging in the pads, its grasp point
+        # tilted away from where its yaw alone puts it) it is held too; a spoon lying on
+        # the table or on a bowl's rim has its centre 4-7 cm aside of a hand at its head
+        # (hanging: only once it is off its support; a hand still 2 cm or more above an
+        # object lying there has not got it, whatever its fingers' opening says)
         gp = self._grasp_point(obj, v)
         dz = v.hand[2] - gp[2]
-        between = (jnp.linalg.norm(v.hand[:2] - gp[:2]) < 0.04) & (dz > -0.02) & (dz < 0.08)
+        up = _ramp(v.pos[obj, 2] - self.env.geom.half_h[obj], 0.002, 0.008)
+        between = (
+            (jnp.linalg.norm(v.hand[:2] - gp[:2]) < 0.04) & (dz > -0.02) & (dz < 0.02 + 0.06 * up)
+        )
+        hang = v.hand[2] - v.pos[obj, 2]
+        lifted = (
+            (v.pos[obj, 2] > self.env.geom.half_h[obj] + 0.015)
+            & (jnp.linalg.norm(v.hand[:2] - v.pos[obj, :2]) < 0.035)
+            & (hang > 0.0)
+            & (hang < 0.09)
+        )
         closed = (v.width < self.extent[obj] + 0.003) & (v.width > self.extent[obj] - 0.012)
-        return between & closed
+        return (between | lifted) & closed
 
     def _placed(self, obj, tgt_xy, tgt_z, v: ExpertView) -> jax.Array:
         po = v.pos[obj]
@@ -323,7 +354,10 @@ class Expert:
         hold_wp = xyz(comp, carry_z + over * (place_gz - carry_z))
         high = _ramp(g[2], carry_z - 0.05, carry_z - 0.02)
         hold_xy = jnp.maximum(high, over)
-        down = 1.0 - _ramp(po[2] - off[2], 0.004, 0.008)
+        # released once down at its target height; into a container within 1.2 cm of it
+        # (a mug comes to rest on a bowl's curved floor 5-6 mm above the plan's height)
+        tol = jnp.where(jnp.all(off[:2] == 0) & (self.env.geom.inner[ref] > 0), 0.012, 0.008)
+        down = 1.0 - _ramp(po[2] - off[2], tol - 0.004, tol)
         release = down * (1.0 - _ramp(err, 0.008, 0.012))
         hold_grip = -1.0 + 2.0 * release
         hold_speed = jnp.where(self.sym[obj] == LONG, 0.5, 1.0)
@@ -331,7 +365,7 @@ class Expert:
         rise_z_gain = _ramp(v.width, self.extent[obj] + 0.006, self.extent[obj] + 0.016)
         rise_wp = xyz(g[:2], g[2] + rise_z_gain * (carry_z - g[2]))
         # approach: over the grasp point, descend in a funnel, close at the grip height
-        want_yaw = self._grasp_yaw(obj, v)
+        want_yaw = self._grasp_yaw(obj, v, tgt, ref, jnp.all(off[:2] == 0))
         dxy = jnp.linalg.norm(g[:2] - gp[:2])
         yaw_err = jnp.abs(_wrap(want_yaw - v.hand_yaw, 2 * jnp.pi))
         # (the funnel is wide: at the edge of the arm's reach the hand sits ~1.4 cm off
@@ -378,7 +412,14 @@ class Expert:
         stroke_wp = xyz(lined_up + on_line * (ahead - lined_up), push_z)
         dist = jnp.linalg.norm(po[:2] - push_tgt)
         stroke_speed = 0.3 + 0.2 * _ramp(dist, 0.06, 0.1)
-        behind = po[:2] - u * (rear + 0.05)
+        # descend 5 cm behind the object's rear, less (down to 3 cm) where that point
+        # leaves the hand's reach (near the robot's base the arm cannot get there high)
+        room = jnp.where(
+            u > 0,
+            (po[:2] - HAND_LO) / jnp.maximum(u, 1e-6),
+            (HAND_HI - po[:2]) / jnp.maximum(-u, 1e-6),
+        )
+        behind = po[:2] - u * (rear + jnp.clip(jnp.min(room) - rear, 0.03, 0.05))
         d_behind = jnp.linalg.norm(g[:2] - behind)
         yaw_err = jnp.abs(_wrap(0.0 - v.hand_yaw, 2 * jnp.pi))
         descend = (1.0 - _ramp(d_behind, 0.01, 0.025)) * (1.0 - _ramp(yaw_err, 0.05, 0.15))
