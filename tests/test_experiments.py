@@ -286,3 +286,26 @@ def test_bc_state_roll_packs_jobs_into_calls_of_one_shape():
         want = np.asarray(k[:, 0], np.float32) + 1000.0 * float(v)
         np.testing.assert_array_equal(out["success"], want)
         assert out["S"].shape == (len(k), 2, 3)
+
+
+def test_tiny_run_reports_phases_and_the_eval_table(tmp_path):
+    from svm_jax import config as config_lib
+
+    tiny_run = _script("tiny_run")
+    run = tmp_path / "run"
+    with pytest.raises(SystemExit, match="config.json does not exist"):
+        tiny_run.report(run, None, None)
+    (run / "phases").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps(config_lib.to_dict(config_lib.get_preset("tiny"))))
+    (run / "phases" / "demos.json").write_text(json.dumps({"episodes": 32, "seconds": 490.1}))
+    with pytest.raises(SystemExit, match="has not finished its eval phase"):
+        tiny_run.report(run, None, None)
+    (run / "phases" / "eval.json").write_text(json.dumps({"policy": 0.25, "seconds": 7.0}))
+    with open(run / "eval.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["policy", "success %"], ["policy", "25.0 [10.2, 49.5]"]])
+    md = tiny_run.report(run, 1500.0, 4.5)
+    assert "| demos | 490.1 | episodes 32 |" in md
+    assert "| eval | 7.0 | policy 0.25 |" in md
+    assert "| policy | 25.0 [10.2, 49.5] |" in md
+    assert "train command wall: 25.0 min, peak memory 4.5 GB" in md
+    assert md.index("| demos |") < md.index("| eval |")
