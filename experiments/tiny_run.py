@@ -46,7 +46,7 @@ def report(run: Path, wall_s: float | None, peak_gb: float | None) -> str:
     t = cfg["train"]
     md = [provenance.header("The tiny run: python -m svm_jax.train", cfg.get("name", "?")),
           f"- run: `{run}`; seed {cfg.get('seed')}; {t.get('demo_episodes')} demonstrations, "
-          f"{t.get('pretrain_steps')} pretraining steps, {t.get('dagger_rounds')} DAgger rounds, "
+          f"{t.get('bc_steps')} pretraining (BC) steps, {t.get('dagger_rounds')} DAgger rounds, "
           f"{t.get('cotrl_steps')} CoT-RL steps; evaluation: {t.get('eval_episodes')} episodes "
           'of the seen split drawn from the "eval" task bank (no training layout)']  # fmt: skip
     if wall_s is not None:
