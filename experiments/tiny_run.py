@@ -1,7 +1,7 @@
 """The README's tiny run, as a result file: phase timings and the final evaluation.
 
     python experiments/tiny_run.py --run runs/tiny [--out experiments/results/tiny_run.md]
-        [--wall-s SECONDS] [--peak-gb GB]
+        [--wall-s SECONDS] [--peak-gb GB] [--note TEXT]
 
 Reads a finished run directory of ``python -m svm_jax.train`` (``phases/*.json``: each
 phase's summary and seconds; ``eval.csv``: the eval phase's seen-split table on the
@@ -27,7 +27,7 @@ from svm_jax.train import PHASES  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def report(run: Path, wall_s: float | None, peak_gb: float | None) -> str:
+def report(run: Path, wall_s: float | None, peak_gb: float | None, note: str = "") -> str:
     """The markdown report of the finished run directory ``run``."""
     if not (run / "config.json").is_file():
         raise SystemExit(f"tiny_run: {run / 'config.json'} does not exist (not a run directory)")
@@ -51,7 +51,8 @@ def report(run: Path, wall_s: float | None, peak_gb: float | None) -> str:
           'of the seen split drawn from the "eval" task bank (no training layout)']  # fmt: skip
     if wall_s is not None:
         md.append(f"- train command wall: {wall_s / 60:.1f} min"
-                  + (f", peak memory {peak_gb:.1f} GB" if peak_gb else ""))  # fmt: skip
+                  + (f", peak memory {peak_gb:.1f} GB" if peak_gb else "")
+                  + (f" ({note})" if note else ""))  # fmt: skip
     md += ["", "| phase | seconds | summary |", "|---|---|---|"]
     for p, s in phases.items():
         rest = {k: v for k, v in s.items() if k != "seconds"}
@@ -71,8 +72,9 @@ def main() -> None:
     ap.add_argument("--out", default=str(RESULTS / "tiny_run.md"))
     ap.add_argument("--wall-s", type=float, default=None)
     ap.add_argument("--peak-gb", type=float, default=None)
+    ap.add_argument("--note", default="", help="how the wall time was measured")
     args = ap.parse_args()
-    text = report(Path(args.run), args.wall_s, args.peak_gb)
+    text = report(Path(args.run), args.wall_s, args.peak_gb, args.note)
     Path(args.out).write_text(text)
     print(text)
 
