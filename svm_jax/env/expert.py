@@ -341,6 +341,7 @@ class Expert:
         hh = self.env.geom.half_h
         g, po = v.hand, v.pos[obj]
         tgt = v.pos[ref, :2] + off[:2]
+        onto = jnp.all(off[:2] == 0)  # a stack or inside: the object goes on or into ref
         carry_z = jnp.maximum(off[2], hh[obj]) + hh[obj] + CLEAR_Z
         gp = self._grasp_point(obj, v)
         holding = self._holding(obj, v)
@@ -356,7 +357,7 @@ class Expert:
         hold_xy = jnp.maximum(high, over)
         # released once down at its target height; into a container within 1.2 cm of it
         # (a mug comes to rest on a bowl's curved floor 5-6 mm above the plan's height)
-        tol = jnp.where(jnp.all(off[:2] == 0) & (self.env.geom.inner[ref] > 0), 0.012, 0.008)
+        tol = jnp.where(onto & (self.env.geom.inner[ref] > 0), 0.012, 0.008)
         down = 1.0 - _ramp(po[2] - off[2], tol - 0.004, tol)
         release = down * (1.0 - _ramp(err, 0.008, 0.012))
         hold_grip = -1.0 + 2.0 * release
@@ -365,7 +366,7 @@ class Expert:
         rise_z_gain = _ramp(v.width, self.extent[obj] + 0.006, self.extent[obj] + 0.016)
         rise_wp = xyz(g[:2], g[2] + rise_z_gain * (carry_z - g[2]))
         # approach: over the grasp point, descend in a funnel, close at the grip height
-        want_yaw = self._grasp_yaw(obj, v, tgt, ref, jnp.all(off[:2] == 0))
+        want_yaw = self._grasp_yaw(obj, v, tgt, ref, onto)
         dxy = jnp.linalg.norm(g[:2] - gp[:2])
         yaw_err = jnp.abs(_wrap(want_yaw - v.hand_yaw, 2 * jnp.pi))
         # (the funnel is wide: at the edge of the arm's reach the hand sits ~1.4 cm off

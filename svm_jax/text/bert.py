@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from svm_jax.text.layers import activation, attention, key_mask, normal
+from svm_jax.text.layers import activation, attention, key_mask, layer_norm, normal
 from svm_jax.text.t5 import masked_mean
 
 
@@ -85,13 +85,7 @@ def _linear(d_in: int, d_out: int, cfg: BertModelConfig, rngs: nnx.Rngs) -> nnx.
 
 
 def _layer_norm(cfg: BertModelConfig, rngs: nnx.Rngs) -> nnx.LayerNorm:
-    return nnx.LayerNorm(
-        cfg.hidden_size,
-        epsilon=cfg.layer_norm_eps,
-        dtype=jnp.dtype(cfg.dtype),
-        use_fast_variance=False,
-        rngs=rngs,
-    )
+    return layer_norm(cfg.hidden_size, cfg.layer_norm_eps, cfg.dtype, rngs)
 
 
 def _embed(n: int, cfg: BertModelConfig, rngs: nnx.Rngs) -> nnx.Embed:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from svm_jax.config import TextConfig
-from svm_jax.text.layers import activation, attention, causal_mask, key_mask, normal
+from svm_jax.text.layers import activation, attention, causal_mask, key_mask, layer_norm, normal
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,13 +80,7 @@ def _linear(d_in: int, d_out: int, std: float, cfg: ClipTextModelConfig, rngs: n
 
 
 def _layer_norm(cfg: ClipTextModelConfig, rngs: nnx.Rngs) -> nnx.LayerNorm:
-    return nnx.LayerNorm(
-        cfg.hidden_size,
-        epsilon=cfg.layer_norm_eps,
-        dtype=jnp.dtype(cfg.dtype),
-        use_fast_variance=False,
-        rngs=rngs,
-    )
+    return layer_norm(cfg.hidden_size, cfg.layer_norm_eps, cfg.dtype, rngs)
 
 
 class CLIPTextEmbeddings(nnx.Module):

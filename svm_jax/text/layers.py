@@ -76,3 +76,10 @@ def causal_mask(length: int) -> jax.Array:
 def key_mask(mask: jax.Array | None) -> jax.Array | None:
     """[N, K] 0/1 padding mask -> bool [N, 1, 1, K] (None stays None)."""
     return None if mask is None else (mask > 0)[:, None, None, :]
+
+
+def layer_norm(size: int, eps: float, dtype: str, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    """Hugging Face's LayerNorm (two-pass variance) at the compute dtype."""
+    return nnx.LayerNorm(
+        size, epsilon=eps, dtype=jnp.dtype(dtype), use_fast_variance=False, rngs=rngs
+    )
