@@ -42,8 +42,10 @@ PICKPLACE, PUSH = 1, 2
 DISTRACTORS = {"none": (3, 4), "medium": (5, 6), "high": (7, 8)}
 CLEARANCE = 0.02
 """Least gap between object footprints on the table (twice this) and around targets."""
-REACH_LO = np.array([0.28, -0.30])
+REACH_LO = np.array([0.33, -0.30])
 REACH_HI = np.array([0.74, 0.30])
+"""Where every planned target (and a push's start) must lie: 2 cm beyond the layout's
+``scene.WORKSPACE_LO`` / ``WORKSPACE_HI`` toward the base, where grasps still hold."""
 ROLES = ("train", "dagger", "eval")
 """Which bank of a seed a consumer draws from (see the module docstring)."""
 

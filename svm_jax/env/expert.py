@@ -284,7 +284,11 @@ class Expert:
             & (hang > 0.0)
             & (hang < 0.09)
         )
-        closed = (v.width < self.extent[obj] + 0.003) & (v.width > self.extent[obj] - 0.012)
+        # a spoon pinched by the tip of its head hangs with the fingers 11-15 mm apart, below
+        # the closed-on-it band: off its support the band reaches 8 mm lower (otherwise the
+        # hold flickers, the fingers open and close at every crossing for 100+ steps)
+        lo = self.extent[obj] - 0.012 - 0.008 * up
+        closed = (v.width < self.extent[obj] + 0.003) & (v.width > lo)
         return (between | lifted) & closed
 
     def _placed(self, obj, tgt_xy, tgt_z, v: ExpertView) -> jax.Array:

@@ -30,9 +30,11 @@ from svm_jax.config import EnvConfig
 
 TABLE_Z = 0.0
 """Height of the table top; the robot base stands on it at the origin."""
-WORKSPACE_LO = np.array([0.30, -0.25])
+WORKSPACE_LO = np.array([0.35, -0.25])
 WORKSPACE_HI = np.array([0.70, 0.25])
-"""Where objects are placed on the table (x, y), metres."""
+"""Where objects are placed on the table (x, y), metres. Not nearer the robot's base than
+0.35 m: there the damped IK holds a grasp poorly (32 traced expert chains: 14 of 98
+grasps were of objects at x < 0.34 m, and 10 of the chains' 23 drops happened there)."""
 RENDER_GROUPS = (0, 1, 2)
 """Geom groups the camera sees (3: robot collision capsules also shown; 4: hidden plane)."""
 CAMERA_POS = (1.15, 0.0, 0.62)
