@@ -3,6 +3,7 @@
     python experiments/bc_state.py [--preset tiny] [--episodes 320] [--batch 64]
         [--sizes 64,128,256] [--chunks 1,16] [--ensemble 0.1] [--dagger 2]
         [--eval-episodes 64] [--holdout 16] [--steps 3000] [--features relative|raw]
+        [--input-noise 0.5]
         [--replay | --no-replay] [--families F1,F2] [--six-dof] [--dart SIGMA]
         [--dart-dims 0,1,2,3,4,5] [--cache FILE] [--out experiments/results]
 
@@ -52,6 +53,9 @@ proprioception, the current task's object and reference (position relative to th
 sin/cos yaw, on-table), the task family, offset, row sign and chain position; the other
 objects and the identity one-hots are dropped (``relative_features``). ``raw`` fits on
 the whole state vector.
+
+``--input-noise S`` (default 0.5): every fitting batch's normalised inputs get N(0, S^2)
+noise, the labels stay clean (a smoothness prior; it halved the held-out MSE, BUILD_NOTES).
 
 ``--ensemble M``: a chunk i steps older weighs exp(M i) in the executed mean (ACT, Zhao
 et al. 2023); -1 runs each chunk open loop instead.
@@ -242,34 +246,47 @@ def mlp_action(params: dict, obs: jax.Array) -> jax.Array:
 
 
 _ADAM = optax.adam(1e-3)
+INPUT_NOISE = 0.5
+"""Default std of the Gaussian noise on normalised MLP inputs while fitting (see
+``fit``; chosen by held-out MSE, BUILD_NOTES)."""
 
 
 @jax.jit
-def _fit_steps(net, opt, x, y, idx, mu, sd):
-    """Adam steps on the MSE over batches x[idx[i]], y[idx[i]]: one scan, one compile per
-    data shape. Returns (net, last batch's MSE)."""
+def _fit_steps(net, opt, x, y, idx, mu, sd, noise, key):
+    """Adam steps on the MSE over batches x[idx[i]], y[idx[i]], each normalised input
+    perturbed by N(0, noise^2): one scan, one compile per data shape. Returns (net, last
+    batch's MSE)."""
 
     def update(c, j):
-        net, opt = c
-        loss = lambda p: jnp.mean((mlp(p, (x[j] - mu) / sd) - y[j]) ** 2)
+        net, opt, key = c
+        key, k = jax.random.split(key)
+        xb = (x[j] - mu) / sd + noise * jax.random.normal(k, (j.shape[0], x.shape[1]))
+        loss = lambda p: jnp.mean((mlp(p, xb) - y[j]) ** 2)
         value, grads = jax.value_and_grad(loss)(net)
         updates, opt = _ADAM.update(grads, opt)
-        return (optax.apply_updates(net, updates), opt), value
+        return (optax.apply_updates(net, updates), opt, key), value
 
-    (net, _), values = jax.lax.scan(update, (net, opt), idx)
+    (net, _, _), values = jax.lax.scan(update, (net, opt, key), idx)
     return net, values[-1]
 
 
-def fit(x: np.ndarray, y: np.ndarray, steps: int, seed: int) -> tuple[dict, float, int]:
+def fit(
+    x: np.ndarray, y: np.ndarray, steps: int, seed: int, noise: float = 0.0
+) -> tuple[dict, float, int]:
     """The MLP fitted on (x, y) pairs (batches of 512 drawn with numpy's rng from seed):
-    (params, final batch MSE, pairs). The arrays are zero-padded to a power of two (never
-    drawn), so growing DAgger sets share a few compiles."""
+    (params, final batch MSE, pairs). ``noise``: the std of Gaussian noise added to every
+    normalised input of a batch (a smoothness prior: the fitted actions vary little
+    within noise of a demonstrated state). The arrays are zero-padded to a power of two
+    (never drawn), so growing DAgger sets share a few compiles."""
     mu, sd = x.mean(0), x.std(0) + 1e-3
     params = init_params(seed, x.shape[1], y.shape[1])
     n = len(x)
     pad = lambda a: np.concatenate([a, np.zeros((2 ** math.ceil(math.log2(n)) - n, *a.shape[1:]), a.dtype)])  # fmt: skip
     idx = np.random.default_rng(seed).integers(0, n, (steps, 512))
-    net, value = _fit_steps(params["net"], _ADAM.init(params["net"]), pad(x), pad(y), idx, mu, sd)
+    net, value = _fit_steps(
+        params["net"], _ADAM.init(params["net"]), pad(x), pad(y), idx, mu, sd,
+        jnp.float32(noise), jax.random.PRNGKey(seed),
+    )  # fmt: skip
     return {"net": net, "mu": jnp.asarray(mu), "sd": jnp.asarray(sd)}, float(value), n
 
 
@@ -408,6 +425,8 @@ def variant_name(args) -> str:
     parts = [args.features, *filter(None, args.families.split(","))]
     parts += [] if args.replay else ["noreplay"]
     parts += ["sixdof"] if args.six_dof else []
+    if args.input_noise != INPUT_NOISE:
+        parts.append(f"noise{args.input_noise:g}".replace(".", "p"))
     parts.append("chunks" + "-".join(str(h) for h in args.chunks))
     if any(h > 1 for h in args.chunks) and args.ensemble != 0.1:
         parts.append("open" if args.ensemble < 0 else f"m{args.ensemble:g}".replace(".", "p"))
@@ -431,7 +450,8 @@ def header_lines(args, data: dict, steps: int, held: int) -> list[str]:
         f"successful ones, the last {args.holdout} are held out ({held} pairs: held-out MSE, "
         "over a chunk's first action; the whole chunk's in the CSV)",
         f"- MLP 3 x 256 GELU on {args.features} features, {args.steps} Adam steps (batch 512, "
-        f"lr 1e-3) per row, refitted from scratch; chunk H > 1 predicts the next H expert "
+        f"lr 1e-3, N(0, {args.input_noise:g}^2) noise on the normalised inputs) per row, "
+        "refitted from scratch; chunk H > 1 predicts the next H expert "
         f"actions, executed by {ens}; train MSE: the last batch's, over the whole chunk",
         f"- DAgger round r: the previous row's MLP drives {args.batch} episodes of the "
         '"dagger" bank in closed loop, the expert labels every visited state (a chunk\'s '
@@ -464,6 +484,8 @@ def parse(argv=None) -> argparse.Namespace:
                     help="successful episodes held out for a test MSE")  # fmt: skip
     ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
     ap.add_argument("--features", choices=("raw", "relative"), default="relative")
+    ap.add_argument("--input-noise", type=float, default=INPUT_NOISE,
+                    help="std of noise on the normalised inputs while fitting")  # fmt: skip
     ap.add_argument("--replay", action=argparse.BooleanOptionalAction, default=True,
                     help="also roll out from the training episodes' initial states")  # fmt: skip
     ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
@@ -508,7 +530,7 @@ def size_rows(args, h: int, n: int, chunked: dict, run, jobs: dict, feats, specs
     x, y = demo_pairs(chunked, n, args.holdout)
     xh, yh = holdout_pairs(chunked, args.holdout)
     rows, t0 = [], time.time()
-    fitted = fit(feats(x), y, args.steps, seed=0)
+    fitted = fit(feats(x), y, args.steps, seed=0, noise=args.input_noise)
     for r in range(args.dagger + 1):
         want = [jobs["eval"], *([jobs["replay"]] if args.replay else [])]
         want += [jobs["dagger"](r + 1)] if r < args.dagger else []
@@ -523,7 +545,7 @@ def size_rows(args, h: int, n: int, chunked: dict, run, jobs: dict, feats, specs
             t0 = time.time()
             dx, dy = dagger_pairs(outs[-1], h)
             x, y = np.concatenate([x, dx]), np.concatenate([y, dy])
-            fitted = fit(feats(x), y, args.steps, seed=0)
+            fitted = fit(feats(x), y, args.steps, seed=0, noise=args.input_noise)
     return rows
 
 
