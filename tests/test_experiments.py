@@ -139,6 +139,12 @@ def test_bc_state_fits_and_refuses_too_few_successful_episodes():
     np.testing.assert_array_equal(x[t : 2 * t], data["S"][2])
     params, mse, pairs = bc.fit(x, y, steps=300, seed=0)
     assert pairs == 4 * t and mse < 0.1 * float(np.var(y))
+    # input noise: a smoother, looser fit of the same pairs, reproducible from the seed
+    noisy, noisy_mse, _ = bc.fit(x, y, steps=300, seed=0, noise=0.5)
+    again, _, _ = bc.fit(x, y, steps=300, seed=0, noise=0.5)
+    a, b = bc.mlp_action(noisy, x), bc.mlp_action(again, x)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert noisy_mse > mse and float(np.mean((np.asarray(a) - y) ** 2)) > mse
     with pytest.raises(ValueError, match="only 4 successful expert episodes; --sizes asks for 5"):
         bc.demo_pairs(data, 5)
     # held out: the last successful episodes, never in a training set
