@@ -436,7 +436,11 @@ class Expert:
         wp = jnp.where(reached, xyz(g[:2], high), jnp.where(stroking, stroke_wp, app_wp))
         xy_gain = jnp.where(reached, 0.0, jnp.where(stroking, 1.0, app_xy))
         speed = jnp.where(stroking, stroke_speed, 1.0)
-        return wp, jnp.zeros(()), -1.0, xy_gain, speed
+        # the fingers close while high and stroke closed; low with something between
+        # them (a push right after placing that object starts with the fingers around
+        # it: closing gripped it and carried it off) they open, and close again up high
+        grip = jnp.where(~stroking & (g[2] < high - 0.03) & (v.width > 0.005), 1.0, -1.0)
+        return wp, jnp.zeros(()), grip, xy_gain, speed
 
     def mode(self, v: ExpertView) -> jax.Array:
         """[] int: which of ``MODES`` the expert is in at the view ``v`` (a diagnostic,
