@@ -363,7 +363,12 @@ class Expert:
         # (a mug comes to rest on a bowl's curved floor 5-6 mm above the plan's height)
         tol = jnp.where(onto & (self.env.geom.inner[ref] > 0), 0.012, 0.008)
         down = 1.0 - _ramp(po[2] - off[2], tol - 0.004, tol)
-        release = down * (1.0 - _ramp(err, 0.008, 0.012))
+        # or within 1.6 cm of it with the hand blocked (the commanded pose 4-8 mm or more
+        # below it: a cube turned in the pads hangs 1.1 cm above the table, and the
+        # fingers touch down first; it was held there until the chain's steps ran out)
+        blocked = _ramp(g[2] - v.base[2], 0.004, 0.008)
+        near = 1.0 - _ramp(po[2] - off[2], tol + 0.004, tol + 0.008)
+        release = jnp.maximum(down, blocked * near) * (1.0 - _ramp(err, 0.008, 0.012))
         hold_grip = -1.0 + 2.0 * release
         hold_speed = jnp.where(self.sym[obj] == LONG, 0.5, 1.0)
         # placed, not holding: open and rise
@@ -377,7 +382,10 @@ class Expert:
         # a target it cannot reach, and a narrow one bounced it up and down)
         aligned = (1.0 - _ramp(dxy, 0.012, 0.03)) * (1.0 - _ramp(yaw_err, 0.05, 0.15))
         app_wp = xyz(gp[:2], carry_z + aligned * (gp[2] - carry_z))
-        app_xy = jnp.maximum(_ramp(g[2], gp[2] + 0.04, gp[2] + 0.07), 1.0 - _ramp(dxy, 0.02, 0.04))
+        # low, the hand moves sideways only within 1-2.5 cm of the grasp point (further off
+        # it rises first: a finger caught an object and dragged it toward the robot's base,
+        # the grasp point moving ahead of the hand)
+        app_xy = jnp.maximum(_ramp(g[2], gp[2] + 0.04, gp[2] + 0.07), 1.0 - _ramp(dxy, 0.01, 0.025))
         close = (1.0 - _ramp(g[2] - gp[2], 0.004, 0.012)) * (1.0 - _ramp(dxy, 0.012, 0.02))
         app_grip = 1.0 - 2.0 * close
         # turning the hand low near objects sweeps them: turn while high or aligned
@@ -427,10 +435,12 @@ class Expert:
         behind = po[:2] - u * (rear + jnp.clip(jnp.min(room) - rear, 0.03, 0.05))
         d_behind = jnp.linalg.norm(g[:2] - behind)
         yaw_err = jnp.abs(_wrap(0.0 - v.hand_yaw, 2 * jnp.pi))
-        descend = (1.0 - _ramp(d_behind, 0.01, 0.025)) * (1.0 - _ramp(yaw_err, 0.05, 0.15))
+        # (wide, as the approach's: at the edge of reach or against a neighbour the hand
+        # stops 1.5-1.7 cm off that point, and a narrow funnel held it hovering there)
+        descend = (1.0 - _ramp(d_behind, 0.02, 0.035)) * (1.0 - _ramp(yaw_err, 0.05, 0.15))
         app_wp = xyz(behind, high + descend * (push_z - high))
         app_xy = jnp.maximum(
-            _ramp(g[2], push_z + 0.04, push_z + 0.07), 1.0 - _ramp(d_behind, 0.02, 0.04)
+            _ramp(g[2], push_z + 0.04, push_z + 0.07), 1.0 - _ramp(d_behind, 0.03, 0.05)
         )
         stroking = low & lane & ~reached
         wp = jnp.where(reached, xyz(g[:2], high), jnp.where(stroking, stroke_wp, app_wp))
