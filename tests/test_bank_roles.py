@@ -101,3 +101,21 @@ def test_evaluator_envs_draw_from_the_eval_bank():
         train = bank_lib.sample_bank(cfg.env, split, 8, seed=2, role="train")
         assert not set(_entries(envs[0].bank)) & set(_entries(train))
         assert _entries(envs[0].bank) == _entries(envs[1].bank)
+
+
+def test_no_chain_pushes_an_object_resting_on_another():
+    """A push of an object a previous primitive stacked or put inside another would tip
+    it off (a can pushed off a cube falls onto its side): no planned chain has one."""
+    b = bank_lib.sample_bank(CFG, "long_horizon", N["long_horizon"], seed=1, role="train")
+    pushes = 0
+    for i in range(len(b)):
+        on_top: set[int] = set()  # objects resting on or in another, as planned
+        for kind, obj, off in zip(b.plan.kind[i], b.plan.obj[i], b.plan.offset[i], strict=True):
+            if kind == bank_lib.PUSH:
+                assert obj not in on_top, (i, b.instructions[i])
+                pushes += 1
+            elif kind == bank_lib.PICKPLACE:
+                on_top.discard(obj)
+                if np.allclose(off[:2], 0):
+                    on_top.add(obj)
+    assert pushes > 0
