@@ -157,9 +157,9 @@ def _simulate(prims, pos: np.ndarray, on: np.ndarray, cat) -> bool:
     support: dict[int, int] = {}  # object -> the object it rests on or in
     for kind, obj, ref, off in prims:
         onto = kind == PICKPLACE and np.allclose(off[:2], 0)  # stack or inside
-        if kind == PUSH and obj in support:
-            return False  # pushed off what it rests on, it falls (a can tipped onto its side)
         if kind == PUSH:
+            if obj in support:
+                return False  # pushed off what it rests on, it falls (a can tipped onto its side)
             d = pos[obj, :2] - pos[ref, :2]
             d = d / (np.linalg.norm(d) + 1e-9)
             tgt = pos[ref, :2] + d * (hw[obj] + hw[ref] + 0.01)
