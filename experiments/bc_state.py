@@ -3,7 +3,7 @@
     python experiments/bc_state.py [--preset tiny] [--episodes 320] [--batch 64]
         [--sizes 64,128,256] [--chunks 1,16] [--ensemble 0.1] [--dagger 2]
         [--eval-episodes 64] [--holdout 16] [--steps 3000] [--features relative|raw]
-        [--input-noise 0.5]
+        [--input-noise 0.5] [--control integrator|hand] [--hand-step 0.02]
         [--replay | --no-replay] [--families F1,F2] [--six-dof] [--dart SIGMA]
         [--dart-dims 0,1,2,3,4,5] [--cache FILE] [--out experiments/results]
 
@@ -59,6 +59,11 @@ noise, the labels stay clean (a smoothness prior; it halved the held-out MSE, BU
 
 ``--ensemble M``: a chunk i steps older weighs exp(M i) in the executed mean (ACT, Zhao
 et al. 2023); -1 runs each chunk open loop instead.
+
+``--control hand --hand-step S`` runs the env (expert and MLP alike) with each action
+applied to the measured hand pose, S metres per unit (``env.control`` / ``env.hand_step``):
+the expert's labels are then a function of the hand and the objects alone, with no
+controller state in them.
 
 ``--six-dof`` turns ``env.upright`` off: the MLP's roll and pitch are executed (the
 expert keeps the hand upright, so its demonstrations never show a tilt corrected).
@@ -424,6 +429,8 @@ def variant_name(args) -> str:
     DAgger rounds, DART."""
     parts = [args.features, *filter(None, args.families.split(","))]
     parts += [] if args.replay else ["noreplay"]
+    if args.control != "integrator":
+        parts.append(f"{args.control}{args.hand_step:g}".replace(".", "p"))
     parts += ["sixdof"] if args.six_dof else []
     if args.input_noise != INPUT_NOISE:
         parts.append(f"noise{args.input_noise:g}".replace(".", "p"))
@@ -489,6 +496,18 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--replay", action=argparse.BooleanOptionalAction, default=True,
                     help="also roll out from the training episodes' initial states")  # fmt: skip
     ap.add_argument("--families", default="", help="env.families (comma list; empty = all)")
+    ap.add_argument(
+        "--control",
+        choices=("integrator", "hand"),
+        default="integrator",
+        help="env.control: what an action moves (BUILD_NOTES, Control)",
+    )
+    ap.add_argument(
+        "--hand-step",
+        type=float,
+        default=0.02,
+        help="env.hand_step: metres per unit action under --control hand",
+    )
     ap.add_argument("--six-dof", action="store_true",
                     help="env.upright off: roll and pitch executed")  # fmt: skip
     ap.add_argument("--dart", type=float, default=0.0,
@@ -554,6 +573,7 @@ def main(argv=None) -> None:
     cfg = dataclasses.replace(
         config_lib.get_preset(args.preset).env,
         obs_mode="state", families=args.families, upright=not args.six_dof,
+        control=args.control, hand_step=args.hand_step,
     )  # fmt: skip
     env = tabletop.TabletopEnv(cfg, "seen", seed=0, role="train")  # demos and their replay
     banks = {r: tabletop.TabletopEnv(cfg, "seen", seed=0, role=r) for r in ("eval", "dagger")}

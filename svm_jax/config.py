@@ -74,6 +74,9 @@ class EnvConfig:
     each step, so an action means the same motion from the same observation) | integrator
     (the previous commanded pose, on a TARGET_LEASH leash). BUILD_NOTES.md, "Control",
     has the measurement behind the default."""
+    hand_step: float = 0.02
+    """Metres the target moves per unit of a[:3] under ``control="hand"`` (the integrator
+    always takes ``tabletop.MAX_DPOS``): the hand follows about a third of it per step."""
     ik_damping: float = 0.05
     """Damping lambda of the least-squares IK."""
     ik_iters: int = 2

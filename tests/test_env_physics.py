@@ -7,6 +7,8 @@ The reference is ``mujoco.mj_step`` (float64 C) on the very model the env builds
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -14,7 +16,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from svm_jax.config import EnvConfig
+from svm_jax.config import EnvConfig, get_preset
 from svm_jax.env import scene, tabletop
 
 N_STEPS = 240
@@ -233,6 +235,20 @@ def test_upright_command_drops_roll_and_pitch_and_six_dof_executes_them():
     tpos, _ = tabletop.command(a, jnp.asarray(edge), jnp.asarray(r0), jnp.asarray(edge), True)
     assert np.all(np.asarray(tpos) <= tabletop.HAND_HI + 1e-6)
     assert float(tpos[0]) == pytest.approx(edge[0], abs=1e-6)  # +x pushed past the edge
+    # a hand-relative step of 5 cm per unit (env.hand_step) moves the target that far
+    tpos, _ = tabletop.command(a, jnp.asarray(ee), jnp.asarray(r0), jnp.asarray(ee), True, 0.05)
+    np.testing.assert_allclose(np.asarray(tpos), ee + np.asarray(a[:3]) * 0.05, atol=1e-6)
+
+
+def test_hand_step_is_the_step_of_hand_control_only_and_checked():
+    """``env.hand_step`` sets the metres per unit action under ``control="hand"``; the
+    integrator keeps ``MAX_DPOS``; a step past the leash is refused by name."""
+    base = get_preset("tiny").env
+    hand = tabletop.TabletopEnv(dataclasses.replace(base, control="hand", hand_step=0.05), "seen")
+    integ = tabletop.TabletopEnv(dataclasses.replace(base, hand_step=0.05), "seen")
+    assert hand.dpos_step == 0.05 and integ.dpos_step == tabletop.MAX_DPOS
+    with pytest.raises(ValueError, match="hand_step"):
+        tabletop.TabletopEnv(dataclasses.replace(base, control="hand", hand_step=0.2), "seen")
 
 
 def test_default_controller_keeps_the_hand_upright_under_roll_and_pitch(

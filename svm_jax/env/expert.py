@@ -332,7 +332,7 @@ class Expert:
 
     def _action(self, v, wp, yaw_goal, grip, xy_gain, speed) -> jax.Array:
         """Proportional steps toward (wp [3], yaw_goal []), saturated by the vector norm."""
-        dpos = (wp - v.base) / tabletop.MAX_DPOS
+        dpos = (wp - v.base) / self.env.dpos_step
         dpos = dpos * jnp.array([1.0, 1.0, 0.0]) * xy_gain + dpos * jnp.array([0.0, 0.0, 1.0])
         norm = jnp.linalg.norm(dpos)
         dpos = dpos * jnp.minimum(1.0, speed / jnp.maximum(norm, 1e-9))

@@ -5,7 +5,8 @@ action) -> State`` applies a 7-D end-effector action:
 
     a = (dx, dy, dz, droll, dpitch, dyaw, gripper) in [-1, 1]^7 (clipped);
     the hand's target is the measured hand pose (``EnvConfig.control="hand"``; or the
-    previous target, "integrator") moved by a[:3] * MAX_DPOS metres and rotated by
+    previous target, "integrator") moved by a[:3] * MAX_DPOS metres (``hand_step``
+    under "hand") and rotated by
     a[3:6] * MAX_DROT radians (world-frame rotation vector) per control step;
     gripper -1 = closed, +1 = open (finger target 0.04 * (g + 1) / 2 m).
     With ``EnvConfig.upright`` (the default) roll and pitch are not executed: the
@@ -127,10 +128,15 @@ def executed(actions: jax.Array, upright: bool) -> jax.Array:
 
 
 def command(
-    a: jax.Array, target_pos: jax.Array, target_rot: jax.Array, ee: jax.Array, upright: bool
+    a: jax.Array,
+    target_pos: jax.Array,
+    target_rot: jax.Array,
+    ee: jax.Array,
+    upright: bool,
+    step: float = MAX_DPOS,
 ) -> tuple[jax.Array, jax.Array]:
     """The controller's next target pose (position [3], rotation [3, 3]) for a clipped
-    action a [7], the hand at ee [3]: the position on a TARGET_LEASH leash inside the
+    action a [7], the hand at ee [3]: moved by a[:3] * step, on a TARGET_LEASH leash inside the
     workspace, the rotation turned by the world-frame rotation vector a[3:6] * MAX_DROT,
     its roll and pitch dropped when ``upright`` (a turn about world z keeps a vertical
     grip axis vertical).
@@ -141,7 +147,7 @@ def command(
     An MLP fitted to 32 expert episodes (state input) reproduced 0 of them in closed
     loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "Control").
     """
-    tpos = jnp.clip(target_pos + a[:3] * MAX_DPOS, ee - TARGET_LEASH, ee + TARGET_LEASH)
+    tpos = jnp.clip(target_pos + a[:3] * step, ee - TARGET_LEASH, ee + TARGET_LEASH)
     tpos = jnp.clip(tpos, HAND_LO, HAND_HI)
     turn = executed(a, upright)[3:6] * MAX_DROT
     return tpos, _rotvec_to_mat(turn) @ target_rot
@@ -189,6 +195,12 @@ class TabletopEnv(Env):
             raise ValueError(f"EnvConfig.obs_mode={cfg.obs_mode!r}; known: full, state")
         if cfg.control not in ("hand", "integrator"):
             raise ValueError(f"EnvConfig.control={cfg.control!r}; known: hand, integrator")
+        if not 0.0 < cfg.hand_step <= TARGET_LEASH:
+            raise ValueError(
+                f"EnvConfig.hand_step={cfg.hand_step!r}: must be in (0, {TARGET_LEASH}] m"
+            )
+        self.dpos_step = MAX_DPOS if cfg.control == "integrator" else cfg.hand_step
+        """Metres the target moves per unit of an action's a[:3]."""
         self.mj_model = scene.build_model(cfg, split)
         self.mx = mjx.put_model(self.mj_model)
         self.catalogue = scene.catalogue(split)
@@ -354,7 +366,7 @@ class TabletopEnv(Env):
         a = jnp.clip(action, -1.0, 1.0)
         ee = d.site_xpos[self.site]
         base_pos, base_rot = self.command_base(d, ep)
-        tpos, trot = command(a, base_pos, base_rot, ee, self.cfg.upright)
+        tpos, trot = command(a, base_pos, base_rot, ee, self.cfg.upright, self.dpos_step)
         q_cmd = self._ik(d, tpos, trot)
         finger = 0.04 * (a[6] + 1.0) / 2.0
         ctrl = jnp.concatenate([q_cmd, jnp.stack([finger, finger])]).astype(d.ctrl.dtype)
