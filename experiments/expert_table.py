@@ -1,7 +1,7 @@
 """The scripted expert's success per task family, on seen atomic tasks and long-horizon chains.
 
     python experiments/expert_table.py [--seen 256] [--long 64] [--batch 32]
-        [--controls integrator] [--seed 1] [--preset tiny]
+        [--controls integrator] [--hand-step 0.02] [--seed 1] [--preset tiny]
 
 Each split's episodes are drawn from the "train" task bank of seed ``--seed`` (the
 demonstrations' bank) and rolled out in batched MJX worlds with state observations.
@@ -40,10 +40,15 @@ from svm_jax.report import fmt, fmt_rate  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def run_split(preset: str, control: str, split: str, episodes: int, batch: int, seed: int):
+def run_split(
+    preset: str, control: str, split: str, episodes: int, batch: int, seed: int,
+    hand_step: float = 0.02,
+):  # fmt: skip
     """Per-episode arrays: success, subtasks, n_subtasks, spatial_error_cm, length, mode,
     family (one rollout program, ``episodes / batch`` calls)."""
-    cfg = dataclasses.replace(get_preset(preset).env, obs_mode="state", control=control)
+    cfg = dataclasses.replace(
+        get_preset(preset).env, obs_mode="state", control=control, hand_step=hand_step
+    )
     env = tabletop.TabletopEnv(cfg, split, seed=seed, role="train")
     ex = expert_lib.Expert(env)
     steps = cfg.long_horizon_steps if split == "long_horizon" else cfg.episode_steps
@@ -100,13 +105,21 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--controls", default="integrator", help="EnvConfig.control values")
+    ap.add_argument(
+        "--hand-step",
+        type=float,
+        default=0.02,
+        help="EnvConfig.hand_step: metres per unit action under the hand controller",
+    )
     ap.add_argument("--out", default="", help="stem (default experiments/results/expert_<preset>)")
     args = ap.parse_args()
     rows, walls = [], []
     for control in args.controls.split(","):
         for split, n in (("seen", args.seen), ("long_horizon", args.long)):
             if n:
-                res = run_split(args.preset, control, split, n, min(args.batch, n), args.seed)
+                res = run_split(
+                    args.preset, control, split, n, min(args.batch, n), args.seed, args.hand_step
+                )
                 rows += rows_of(res, control, split)
                 walls.append(f"{control} {split} {res['seconds']:.0f} s")
     stem = Path(args.out or RESULTS / f"expert_{args.preset}")
