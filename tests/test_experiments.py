@@ -157,6 +157,16 @@ def test_bc_state_fits_and_refuses_too_few_successful_episodes():
         bc.demo_pairs(data, 4, holdout=1)
 
 
+def test_bc_state_variant_names_its_controller_and_file_stem():
+    """Results of the hand controller never overwrite the default's: the stem names it."""
+    bc = _script("bc_state")
+    default = bc.variant_name(bc.parse(["--chunks", "1", "--dagger", "1"]))
+    hand = bc.variant_name(bc.parse(["--chunks", "1", "--dagger", "1", "--control", "hand",
+                                     "--hand-step", "0.05"]))  # fmt: skip
+    assert default == "relative_chunks1_dagger1"
+    assert hand == "relative_hand0p05_chunks1_dagger1"
+
+
 def test_bc_state_action_chunks_and_their_execution():
     """``--chunks``: the targets are the next H actions (the last valid one repeated past
     the episode's end), and the MLP's chunk is executed by ``agent.ensemble_step``
