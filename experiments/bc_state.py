@@ -52,7 +52,8 @@ the largest size + K successes; sizes with too few are skipped (and said so).
 proprioception, the current task's object and reference (position relative to the hand,
 sin/cos yaw, on-table), the task family, offset, row sign and chain position; the other
 objects and the identity one-hots are dropped (``relative_features``). ``raw`` fits on
-the whole state vector.
+the whole state vector; ``egocentric`` is ``relative`` without the hand's x and y (every
+position then relative to the hand: nothing to key a memorised path on).
 
 ``--input-noise S`` (default 0.5): every fitting batch's normalised inputs get N(0, S^2)
 noise, the labels stay clean (a smoothness prior; it halved the held-out MSE, BUILD_NOTES).
@@ -490,7 +491,7 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--holdout", type=int, default=16,
                     help="successful episodes held out for a test MSE")  # fmt: skip
     ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
-    ap.add_argument("--features", choices=("raw", "relative"), default="relative")
+    ap.add_argument("--features", choices=("raw", "relative", "egocentric"), default="relative")
     ap.add_argument("--input-noise", type=float, default=INPUT_NOISE,
                     help="std of noise on the normalised inputs while fitting")  # fmt: skip
     ap.add_argument("--replay", action=argparse.BooleanOptionalAction, default=True,
@@ -579,7 +580,8 @@ def main(argv=None) -> None:
     banks = {r: tabletop.TabletopEnv(cfg, "seen", seed=0, role=r) for r in ("eval", "dagger")}
     steps, k = env.cfg.episode_steps, len(env.catalogue)
     relative = functools.partial(relative_features, k=k)
-    feats = relative if args.features == "relative" else (lambda s: s)
+    feats = {"relative": relative, "raw": lambda s: s,
+             "egocentric": lambda s: relative(s)[..., 2:]}[args.features]  # fmt: skip
     d_feat = feats(np.zeros((1, env.state_obs_size), np.float32)).shape[-1]
     runs = {h: make_closed_loop(env, h, args.ensemble, feats, steps) for h in args.chunks}
     h0 = args.chunks[0]
