@@ -363,6 +363,12 @@ def relative_features(s, k: int):
     return xp.concatenate([s[..., :p], *a, *b, *rest], -1)
 
 
+def egocentric_features(s, k: int):
+    """``relative_features`` without the hand's x and y (its first two columns): every
+    horizontal position is then relative to the hand."""
+    return relative_features(s, k)[..., 2:]
+
+
 # ----- the report ------------------------------------------------------------------------
 def counts(names: list[str]) -> str:
     """How often each name occurs, most frequent first (ties by name): "push 3, inside 1";
@@ -506,7 +512,7 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument(
         "--hand-step",
         type=float,
-        default=0.02,
+        default=config_lib.EnvConfig.hand_step,
         help="env.hand_step: metres per unit action under --control hand",
     )
     ap.add_argument("--six-dof", action="store_true",
@@ -581,7 +587,7 @@ def main(argv=None) -> None:
     steps, k = env.cfg.episode_steps, len(env.catalogue)
     relative = functools.partial(relative_features, k=k)
     feats = {"relative": relative, "raw": lambda s: s,
-             "egocentric": lambda s: relative(s)[..., 2:]}[args.features]  # fmt: skip
+             "egocentric": functools.partial(egocentric_features, k=k)}[args.features]  # fmt: skip
     d_feat = feats(np.zeros((1, env.state_obs_size), np.float32)).shape[-1]
     runs = {h: make_closed_loop(env, h, args.ensemble, feats, steps) for h in args.chunks}
     h0 = args.chunks[0]

@@ -31,7 +31,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import provenance  # noqa: E402
 
-from svm_jax.config import get_preset  # noqa: E402
+from svm_jax.config import EnvConfig, get_preset  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
@@ -42,7 +42,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def run_split(
     preset: str, control: str, split: str, episodes: int, batch: int, seed: int,
-    hand_step: float = 0.02,
+    hand_step: float = EnvConfig.hand_step,
 ):  # fmt: skip
     """Per-episode arrays: success, subtasks, n_subtasks, spatial_error_cm, length, mode,
     family (one rollout program, ``episodes / batch`` calls)."""
@@ -108,7 +108,7 @@ def main() -> None:
     ap.add_argument(
         "--hand-step",
         type=float,
-        default=0.02,
+        default=EnvConfig.hand_step,
         help="EnvConfig.hand_step: metres per unit action under the hand controller",
     )
     ap.add_argument("--out", default="", help="stem (default experiments/results/expert_<preset>)")

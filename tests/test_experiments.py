@@ -233,6 +233,8 @@ def test_bc_state_relative_features_pick_the_task_objects():
     np.testing.assert_allclose(
         bc.relative_features(jnp.asarray(batch), k), bc.relative_features(batch, k)
     )
+    # egocentric: the same without the hand's x and y (the proprio's first two columns)
+    np.testing.assert_array_equal(bc.egocentric_features(s, k), want[2:])
 
 
 def test_bc_state_dagger_chunk_labels_are_the_windowed_expert_labels():

@@ -6,8 +6,8 @@ action) -> State`` applies a 7-D end-effector action:
     a = (dx, dy, dz, droll, dpitch, dyaw, gripper) in [-1, 1]^7 (clipped);
     the hand's target is the measured hand pose (``EnvConfig.control="hand"``; or the
     previous target, "integrator") moved by a[:3] * MAX_DPOS metres (``hand_step``
-    under "hand") and rotated by
-    a[3:6] * MAX_DROT radians (world-frame rotation vector) per control step;
+    under "hand") and rotated by a[3:6] * MAX_DROT radians (world-frame rotation
+    vector) per control step;
     gripper -1 = closed, +1 = open (finger target 0.04 * (g + 1) / 2 m).
     With ``EnvConfig.upright`` (the default) roll and pitch are not executed: the
     hand stays pointing down and turns about the vertical only (``command``).
