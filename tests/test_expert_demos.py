@@ -62,7 +62,10 @@ def test_demos_round_trip_through_disk_and_loader(run, tmp_path):
     assert batch["actions"].shape == (3, 8, 7) and batch["rgb"].shape[:2] == (3, 8)
     assert batch["tokens"].shape == (3, env.cfg.instruction_len)
     assert np.all(batch["valid"] == 1)  # windows start inside the valid steps
-    assert np.all(loaded["success"][np.isin(loaded["bank_index"], loaded["bank_index"])] >= 0)
+    # the per-episode outcomes and the bank entries they came from survive the round trip
+    for f in ("success", "spatial_error_cm", "bank_index", "subtasks"):
+        np.testing.assert_array_equal(loaded[f], data[f], err_msg=f)
+    assert meta["instructions"] == [env.bank.instructions[i] for i in data["bank_index"]]
 
 
 def test_load_names_the_missing_file(tmp_path):
