@@ -44,7 +44,7 @@ MODES = {("mamba", "step"): "Mamba recurrent step",
          ("transformer", "sequence"): "Transformer full attention"}  # fmt: skip
 COLUMNS = ["decoder", "mode", "horizon", "batch", "ms_per_step", "ms_per_sequence",
            "compiled_peak_bytes", "argument_size_in_bytes", "temp_size_in_bytes",
-           "device_peak_bytes", "skipped", "steps_timed", "d_model", "layers", "scan_chunk",
+           "device_peak_bytes", "memory_error", "skipped", "steps_timed", "d_model", "layers", "scan_chunk",
            "preset", "device", "platform"]  # fmt: skip
 
 
@@ -64,7 +64,7 @@ def _cell(r: dict) -> str:
     if "skipped" in r:
         return f"skipped ({r['compiled_peak_bytes'] / 2**20:.0f} MiB est.)"
     ms = r.get("ms_per_step", r.get("ms_per_sequence"))
-    return f"{ms:.3g} ms, {r.get('compiled_peak_bytes', 0) / 2**20:.3g} MiB"
+    return f"{ms:.3g} ms, {bench_decoder.peak_mib(r)} MiB"
 
 
 def table3(rows: list[dict], batch: int) -> str:

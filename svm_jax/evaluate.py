@@ -232,7 +232,7 @@ def table3(cfg: Config) -> list[dict]:
     """Decoder runtime per closed-loop step at the episode length, and compiled memory."""
     from flax import nnx
 
-    from svm_jax.bench.decoder import bench_step
+    from svm_jax.bench.decoder import bench_step, peak_mib
     from svm_jax.models.policy import make_decoder
 
     rows = []
@@ -245,7 +245,7 @@ def table3(cfg: Config) -> list[dict]:
         res = bench_step(g, s, 1, h, cfg.model.d_model, warmup=5)
         rows.append({"decoder": decoder + (" (this run)" if decoder == cfg.model.decoder else ""),
                      "ms per step": f"{res['ms_per_step']:.3f}",
-                     "compiled peak MiB": f"{res.get('compiled_peak_bytes', 0) / 2**20:.2f}",
+                     "compiled peak MiB": peak_mib(res),
                      "horizon": h, "device": jax.devices()[0].device_kind})  # fmt: skip
     return rows
 

@@ -109,3 +109,23 @@ def test_mamba_decoder_is_causal():
     y, y2 = f(x), f(x2)
     np.testing.assert_array_equal(y[:, : t + 1], y2[:, : t + 1])
     assert not np.allclose(y[:, t + 1 :], y2[:, t + 1 :])
+
+
+def test_compiled_memory_names_a_failed_analysis():
+    """CPU gives a compiled peak; a backend whose analysis fails says what failed, and the
+    tables print "n/a (reason)" rather than 0 MiB."""
+    from svm_jax.bench.decoder import compiled_memory, peak_mib
+
+    real = compiled_memory(jax.jit(lambda x: x @ x).lower(jnp.ones((64, 64))).compile())
+    assert real["compiled_peak_bytes"] > 0 and peak_mib(real) != "0.00"
+
+    class Unsupported:
+        def memory_analysis(self):
+            raise NotImplementedError("no memory analysis on this backend")
+
+    res = compiled_memory(Unsupported())
+    assert "compiled_peak_bytes" not in res
+    assert (
+        peak_mib(res)
+        == "n/a (memory_analysis failed: NotImplementedError: no memory analysis on this backend)"
+    )

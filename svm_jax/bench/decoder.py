@@ -37,13 +37,15 @@ from svm_jax.models.testing import fast_rngs
 
 
 def compiled_memory(compiled: Any) -> dict[str, int]:
-    """Bytes from a compiled executable's memory analysis (empty if unavailable)."""
+    """Bytes from a compiled executable's memory analysis; where the backend cannot give
+    it, {"memory_error": what failed} instead (tables print "n/a" with the reason, never
+    a zero)."""
     try:
         m = compiled.memory_analysis()
-    except Exception:  # noqa: BLE001 - backends without it
-        return {}
+    except (NotImplementedError, jax.errors.JaxRuntimeError) as e:
+        return {"memory_error": f"memory_analysis failed: {type(e).__name__}: {e}"}
     if m is None:
-        return {}
+        return {"memory_error": "memory_analysis returned None on this backend"}
     fields = (
         "argument_size_in_bytes",
         "output_size_in_bytes",
@@ -148,3 +150,10 @@ def main(argv: list[str]) -> None:
                     continue
                 res = bench_sequence(graphdef, state, batch, horizon, d, args.reps, args.max_gb)
                 print(json.dumps(row | {"mode": "sequence"} | res | device_peak()), flush=True)
+
+
+def peak_mib(res: dict) -> str:
+    """A result's compiled peak in MiB ("%.2f"), or "n/a (reason)" where there is none."""
+    if "compiled_peak_bytes" not in res:
+        return f"n/a ({res.get('memory_error', 'no memory analysis')})"
+    return f"{res['compiled_peak_bytes'] / 2**20:.2f}"
