@@ -50,8 +50,9 @@ CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
 
 
 def slope(y: list[float]) -> list[float]:
-    """Least-squares slope of y over its steps and the slope's 95 % half-width (normal
-    approximation): the trend of the training batches' CLIPScore (new worlds every step)."""
+    """Least-squares slope of y over its steps and the slope's 95 % half-width (Student-t,
+    n - 2 degrees of freedom): the trend of the training batches' CLIPScore (new worlds
+    every step)."""
     y_ = np.asarray(y, np.float64)
     if len(y_) < 3:
         return [float("nan"), float("nan")]
@@ -59,7 +60,10 @@ def slope(y: list[float]) -> list[float]:
     b, a = np.polyfit(x, y_, 1)
     resid = y_ - (a + b * x)
     se = math.sqrt(resid @ resid / (len(y_) - 2) / ((x - x.mean()) @ (x - x.mean())))
-    return [round(float(b), 5), round(1.96 * se, 5)]
+    from scipy import stats
+
+    t = float(stats.t.ppf(0.975, len(y_) - 2))
+    return [round(float(b), 5), round(t * se, 5)]
 
 
 def measure(

@@ -201,11 +201,12 @@ def test_cotrl_clipscore_slope_matches_scipy_linregress():
     from scipy import stats
 
     cs = _script("cotrl_clipscore")
-    y = np.random.default_rng(0).normal(size=60) * 0.15 + 0.002 * np.arange(60)
-    want = stats.linregress(np.arange(60), y)
-    b, half = cs.slope(list(y))
-    assert b == pytest.approx(want.slope, abs=1e-5)
-    assert half == pytest.approx(1.96 * want.stderr, abs=1e-5)
+    for n in (60, 6):  # the half-width is t(0.975, n - 2) standard errors (2.78 at n = 6)
+        y = np.random.default_rng(0).normal(size=n) * 0.15 + 0.002 * np.arange(n)
+        want = stats.linregress(np.arange(n), y)
+        b, half = cs.slope(list(y))
+        assert b == pytest.approx(want.slope, abs=1e-5)
+        assert half == pytest.approx(stats.t.ppf(0.975, n - 2) * want.stderr, abs=1e-5)
     assert np.isnan(cs.slope([0.1, 0.2])).all()
 
 
