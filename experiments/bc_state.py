@@ -2,7 +2,7 @@
 
     python experiments/bc_state.py [--preset tiny] [--episodes 320] [--batch 64]
         [--sizes 64,128,256] [--chunks 1,16] [--ensemble 0.1] [--dagger 2]
-        [--eval-episodes 64] [--holdout 16] [--steps 3000] [--features relative|raw]
+        [--eval-episodes 64] [--holdout 16] [--steps 3000] [--features relative|raw|egocentric|nearfield]
         [--input-noise 0.5] [--control integrator|hand] [--hand-step 0.02]
         [--replay | --no-replay] [--families F1,F2] [--six-dof] [--dart SIGMA]
         [--dart-dims 0,1,2,3,4,5] [--cache FILE] [--out experiments/results]
@@ -53,7 +53,9 @@ proprioception, the current task's object and reference (position relative to th
 sin/cos yaw, on-table), the task family, offset, row sign and chain position; the other
 objects and the identity one-hots are dropped (``relative_features``). ``raw`` fits on
 the whole state vector; ``egocentric`` is ``relative`` without the hand's x and y (every
-position then relative to the hand: nothing to key a memorised path on).
+position then relative to the hand: nothing to key a memorised path on); ``nearfield``
+adds tanh(v / 2 cm) of the task object's offset from the hand and from its target
+(``nearfield_features``: resolution where the expert's funnels decide).
 
 ``--input-noise S`` (default 0.5): every fitting batch's normalised inputs get N(0, S^2)
 noise, the labels stay clean (a smoothness prior; it halved the held-out MSE, BUILD_NOTES).
@@ -369,6 +371,28 @@ def egocentric_features(s, k: int):
     return relative_features(s, k)[..., 2:]
 
 
+NEAR_SCALE = 0.02
+"""Length (m) of the near-field features' tanh: one unit of the expert's motion."""
+
+
+def nearfield_features(s, k: int):
+    """``relative_features`` plus the near field at the expert's resolution: tanh(v / 2 cm)
+    of the task object's position relative to the hand and of its offset from its target
+    (the reference's position plus the task offset in xy, the offset's absolute height in
+    z). Normalised by their spread over a whole episode, centimetre errors near an object
+    are a small fraction of one unit; here they span the tanh's linear range."""
+    xp = jnp if isinstance(s, jax.Array) else np
+    p = config_lib.PROPRIO_DIM
+    r = relative_features(s, k)
+    a, b = r[..., p : p + 3], r[..., p + 6 : p + 9]  # task object, reference: rel. to the hand
+    base = p + 6 * k + 5 + 2 * k
+    off = s[..., base : base + 3]
+    z = a[..., 2:] + s[..., 2:3] - off[..., 2:]  # the object's height over its target height
+    to_target = xp.concatenate([(b + off - a)[..., :2], z], -1)
+    near = xp.tanh(xp.concatenate([a, to_target], -1) / NEAR_SCALE)
+    return xp.concatenate([r, near], -1)
+
+
 # ----- the report ------------------------------------------------------------------------
 def counts(names: list[str]) -> str:
     """How often each name occurs, most frequent first (ties by name): "push 3, inside 1";
@@ -497,7 +521,8 @@ def parse(argv=None) -> argparse.Namespace:
     ap.add_argument("--holdout", type=int, default=16,
                     help="successful episodes held out for a test MSE")  # fmt: skip
     ap.add_argument("--steps", type=int, default=3000, help="Adam steps per MLP (batch 512)")
-    ap.add_argument("--features", choices=("raw", "relative", "egocentric"), default="relative")
+    ap.add_argument("--features", choices=("raw", "relative", "egocentric", "nearfield"),
+                    default="relative")  # fmt: skip
     ap.add_argument("--input-noise", type=float, default=INPUT_NOISE,
                     help="std of noise on the normalised inputs while fitting")  # fmt: skip
     ap.add_argument("--replay", action=argparse.BooleanOptionalAction, default=True,
@@ -587,7 +612,8 @@ def main(argv=None) -> None:
     steps, k = env.cfg.episode_steps, len(env.catalogue)
     relative = functools.partial(relative_features, k=k)
     feats = {"relative": relative, "raw": lambda s: s,
-             "egocentric": functools.partial(egocentric_features, k=k)}[args.features]  # fmt: skip
+             "egocentric": functools.partial(egocentric_features, k=k),
+             "nearfield": functools.partial(nearfield_features, k=k)}[args.features]  # fmt: skip
     d_feat = feats(np.zeros((1, env.state_obs_size), np.float32)).shape[-1]
     runs = {h: make_closed_loop(env, h, args.ensemble, feats, steps) for h in args.chunks}
     h0 = args.chunks[0]

@@ -328,3 +328,26 @@ def test_tiny_run_reports_phases_and_the_eval_table(tmp_path):
     assert "| policy | 25.0 [10.2, 49.5] |" in md
     assert "train command wall: 25.0 min, peak memory 4.5 GB" in md
     assert md.index("| demos |") < md.index("| eval |")
+
+
+def test_bc_state_nearfield_features_add_the_task_objects_near_field():
+    """``nearfield``: the relative features, then tanh(v / 2 cm) of the task object's
+    offset from the hand and of its offset from its target (reference xy + task offset,
+    the offset's absolute height), on a state with a real encoding layout."""
+    from svm_jax.config import PROPRIO_DIM
+
+    bc = _script("bc_state")
+    k, p = 3, PROPRIO_DIM
+    proprio = np.zeros(p, np.float32)
+    proprio[:3] = [0.5, 0.0, 0.2]  # the hand
+    objs = np.zeros((k, 6), np.float32)
+    objs[2, :3] = [0.52, 0.01, 0.03]  # the task object (a)
+    objs[0, :3] = [0.40, 0.10, 0.02]  # its reference (b)
+    fam, a, b = np.eye(5)[0], np.eye(k)[2], np.eye(k)[0]
+    offset, row_sign, chain = np.array([-0.1, 0.0, 0.02]), np.ones(1), np.eye(10)[0]
+    s = np.concatenate([proprio, objs.ravel(), fam, a, b, offset, row_sign, chain])
+    s = s.astype(np.float32)
+    near = np.tanh(np.array([0.02, 0.01, -0.17, 0.40 - 0.1 - 0.52, 0.10 - 0.01, 0.01]) / 0.02)
+    got = bc.nearfield_features(s, k)
+    np.testing.assert_array_equal(got[:-6], bc.relative_features(s, k))
+    np.testing.assert_allclose(got[-6:], near, atol=1e-4)
