@@ -36,7 +36,7 @@ from svm_jax.models.policy import make_decoder
 from svm_jax.models.testing import fast_rngs
 
 
-def compiled_memory(compiled: Any) -> dict[str, int]:
+def compiled_memory(compiled: Any) -> dict[str, int | str]:
     """Bytes from a compiled executable's memory analysis; where the backend cannot give
     it, {"memory_error": what failed} instead (tables print "n/a" with the reason, never
     a zero)."""
