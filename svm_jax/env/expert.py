@@ -66,6 +66,9 @@ ROUND, SQUARE, LONG = 0, 1, 2
 _SYM = {"cube": SQUARE, "brick": LONG, "spoon": LONG, "plate": SQUARE, "bowl": SQUARE}
 SPOON_HEAD_WIDTH = 0.028
 """Width of the spoon's head box across the pads (it is grasped there)."""
+GRASP_CLEAR = 0.015
+"""Finger clearance (m) to a neighbour that a grasp needs: a grasp yaw with less is
+avoided; beyond it the least turn wins (more clearance is not worth a turn)."""
 
 
 MODES = ("approach", "holding", "placed", "push: approach", "push: low", "idle")
@@ -218,11 +221,14 @@ class Expert:
         """Hand yaw (relative to home) that closes the fingers across the object.
 
         Among the grasps the object's symmetry allows (1 for long objects, 2 for square,
-        6 for round 12-sided prisms, closed on two faces) take the one whose open fingers
-        land farthest from the neighbours, both where the object is picked up and where
-        it is released at its target xy ``tgt`` (the hand does not turn while carrying:
-        fingers opening across a row, a cube's neighbour 1 cm away, push it), with a
-        preference for the hand's current yaw; a mug is never closed across its handle.
+        6 for round 12-sided prisms, closed on two faces) take the least turn from the
+        hand's current yaw whose open fingers land ``GRASP_CLEAR`` or more from the
+        neighbours, both where the object is picked up and where it is released at its
+        target xy ``tgt`` (the hand does not turn while carrying: fingers opening across a
+        row, a cube's neighbour 1 cm away, push it); below that, clearance outweighs the
+        turn (a quarter turn is worth 3 mm). A mug is never closed across its handle.
+        (Maximising clearance up to 5 cm instead made the turn's direction a function
+        of every neighbour's place, which a state-vector policy did not learn.)
         ``onto``: the object goes on or into ``ref``, which then is no neighbour at the
         target. A deterministic function of the state.
         """
@@ -251,7 +257,7 @@ class Expert:
             clearance(fingers, others), clearance(at_tgt, others & ~(onto & (k == ref)))
         )
         turn = jnp.abs(_wrap(cand - v.hand_yaw, 2 * jnp.pi))
-        score = jnp.minimum(clear, 0.05) - 0.02 * turn
+        score = jnp.minimum(clear, GRASP_CLEAR) - 0.002 * turn
         across_handle = jnp.abs(_wrap(axis_yaw - yaw[obj], jnp.pi)) < 0.8
         score = score - jnp.where(self.handle[obj] & across_handle, 1.0, 0.0)
         return cand[jnp.argmax(jnp.where(j < n_ok, score, -jnp.inf))]
