@@ -121,3 +121,39 @@ def test_action_saturates_by_norm_with_a_linear_zone(state_env, reset_state):
     assert np.linalg.norm(a[:3]) == pytest.approx(0.5, abs=1e-5)
     d = np.array([0.3, 0.1, -0.05])
     np.testing.assert_allclose(a[:3] / np.linalg.norm(a[:3]), d / np.linalg.norm(d), atol=1e-5)
+
+
+def test_grasp_yaw_is_the_least_turn_among_grasps_clear_of_neighbours(state_env, reset_state):
+    """A cube's two grasps, the hand's yaw 0.2 rad nearer one: alone, or with a neighbour
+    3 cm from that grasp's finger (more room is not worth a turn), the nearer is taken;
+    with the neighbour 1 cm away (within ``GRASP_CLEAR``) the other."""
+    ex = expert_lib.Expert(state_env)
+    v = ex.view(reset_state)
+    k = v.pos.shape[0]
+    cube = next(i for i, o in enumerate(state_env.catalogue) if o.shape == "cube")
+    other = next(i for i in range(k) if i != cube)
+    hw = float(state_env.geom.half_w[other])
+    wrap = lambda x, p: (x + p / 2) % p - p / 2
+    for yaw in (0.3, -0.5, 1.2):
+        # the two grasps of a square object, relative to home (float64 host reference)
+        near = wrap(yaw - ex.home_axis_yaw, np.pi / 2)
+        far = wrap(near + np.pi / 2, np.pi)
+        hand_yaw = near + np.sign(far - near) * (np.pi / 4 - 0.1)
+        axis = near + ex.home_axis_yaw
+        out = np.array([np.cos(axis), np.sin(axis)])  # from the cube toward near's finger
+        for gap, want in ((None, near), (0.03, near), (0.01, far)):
+            pos = np.zeros((k, 3), np.float32)
+            pos[:, 0], pos[:, 2] = 0.5, 0.03
+            pos[cube] = (0.5, 0.0, 0.02)
+            on = np.zeros(k, bool)
+            on[cube] = True
+            if gap is not None:
+                on[other] = True
+                pos[other, :2] = pos[cube, :2] + out * (expert_lib.FINGER_REACH + hw + gap)
+            yaws = np.zeros(k, np.float32)
+            yaws[cube] = yaw
+            view = v._replace(pos=jnp.asarray(pos), yaw=jnp.asarray(yaws),
+                              on_table=jnp.asarray(on), hand_yaw=jnp.float32(hand_yaw))  # fmt: skip
+            tgt = jnp.array([0.5, 0.25])
+            got = float(ex._grasp_yaw(cube, view, tgt, other, jnp.bool_(False)))
+            assert got == pytest.approx(want, abs=1e-5), (yaw, gap)
