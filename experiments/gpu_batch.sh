@@ -10,13 +10,14 @@
 #   5: CoT-RL's CLIPScore rise (issue 4) from a carried pretrained run: also carry runs/tiny-cot-gpu
 #      (config.json, text/, phases/, ckpt/{pretrain,summarizer}/latest of a tiny run);
 #      KEYS=32 for more evaluation keys (each seed's line gives the paired interval over them)
-#   6: the behaviour-cloning-from-state table (issue 5) in one call: 320 expert episodes of the
-#      train bank; state MLPs, one-step and on 16-action chunks, fitted on 64 / 128 / 256 of
-#      them, each then 2 DAgger rounds of 64 dagger-bank episodes; every row's seen success on
-#      64 eval-bank layouts, the replay of 64 of its training episodes, "of expert" (the
-#      expert's row on the same layouts) and its failures per task family and expert mode.
-#      The expert's episodes are cached in /tmp: a call cut off by the limit, repeated at
-#      once on the warm machine, skips them. bc_state.py's defaults are this table (on CPU: hours)
+#   6: the behaviour-cloning-from-state table in one call: 320 expert episodes of the
+#      train bank; state MLPs on near-field features, one-step and on 16-action chunks,
+#      fitted on 64 / 128 / 256 of them, each then 2 DAgger rounds of 64 dagger-bank
+#      episodes; every row's seen success on 64 eval-bank layouts, the replay of 64 of its
+#      training episodes, "of expert" (the expert's row on the same layouts) and its
+#      failures per task family and expert mode. CHUNKS=1 or 16 for one half. The expert's
+#      episodes are cached in /tmp: a call cut off by the limit, repeated at once on the
+#      warm machine, skips them (on CPU the table takes hours)
 #   7: the tiny VLA trained at GPU scale (issue 5): 256 demonstrations, 3000 BC steps of 32
 #      whole episodes, no CoT-RL, 64 seen evaluation episodes; CHUNK=16 (default) or 1 for
 #      model.action_chunk. The run directory (runs/gpu7-c$CHUNK, ignored) stays on the warm
@@ -69,8 +70,9 @@ fi
 if [ "$part" = 6 ]; then
   # every rollout call is 3 groups x 64 episodes (a row's eval, replay and next DAgger round)
   run 590 python3 experiments/bc_state.py --episodes 320 --batch 64 --sizes 64,128,256 \
-    --chunks 1,16 --dagger 2 --replay --features relative --eval-episodes 64 --holdout 16 \
-    --cache /tmp/bc320.npz --out "${OUT:-experiments/results}"
+    --chunks ${CHUNKS:-1,16} --dagger 2 --replay --features nearfield --input-noise 0.05 \
+    --steps 6000 --eval-episodes 64 --holdout 16 --cache /tmp/bc320.npz \
+    --out "${OUT:-experiments/results}"
 fi
 if [ "$part" = 7 ]; then
   c=${CHUNK:-16}; r=runs/gpu7-c$c; other=$(ls -d runs/gpu7-c*/demos 2>/dev/null | head -1)

@@ -18,14 +18,20 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def commit() -> str:
-    """``git rev-parse HEAD`` of the repository (``+dirty`` with uncommitted changes)."""
+    """``git rev-parse HEAD`` of the repository (``+dirty`` with uncommitted changes). A
+    copy without its ``.git`` (a tree shipped to a remote machine) gives ``$SVM_JAX_COMMIT``
+    marked as such, else "unknown"."""
+    shipped = os.environ.get("SVM_JAX_COMMIT", "")
+    shipped = f"{shipped} (SVM_JAX_COMMIT: a copy without .git)" if shipped else "unknown"
     try:
         run = lambda *a: subprocess.run(["git", *a], cwd=REPO, capture_output=True, text=True)
-        head = run("rev-parse", "HEAD").stdout.strip() or "unknown"
+        head = run("rev-parse", "HEAD").stdout.strip()
+        if not head:
+            return shipped
         dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
         return head + ("+dirty" if dirty else "")
     except OSError:
-        return "unknown"
+        return shipped
 
 
 def machine() -> str:
