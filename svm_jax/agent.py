@@ -26,13 +26,16 @@ from svm_jax.models.fusion import Gates
 
 
 class TextStack(NamedTuple):
-    """The frozen text side of a run: tokenizer, instruction encoder T, reward encoder phi."""
+    """The frozen text side of a run: the run's tokenizer (phi's, the summarizer's),
+    instruction encoder T, reward encoder phi, and T's own tokenizer (None: ``tok``;
+    all-MiniLM-L6-v2 brings its WordPiece one)."""
 
     tok: Any
     enc_graphdef: nnx.GraphDef
     enc_params: nnx.State
     phi_graphdef: nnx.GraphDef
     phi_params: nnx.State
+    enc_tok: Any = None
 
 
 class Instructions(NamedTuple):
@@ -50,7 +53,7 @@ def instruction_table(text: TextStack, instructions: list[str], max_len: int) ->
     return Instructions(
         *frozen_tables(
             text.enc_graphdef, text.enc_params, text.phi_graphdef, text.phi_params,
-            text.tok, instructions, max_len,
+            text.tok, instructions, max_len, text.enc_tok,
         )
     )  # fmt: skip
 

@@ -29,10 +29,20 @@ def load_text(run_root: Path, cfg: Config):
             raise TrainingError(f"{d / sub} is missing: run the text phase first")
     tok = load_tokenizer(d / "tokenizer")
     phi = load_checkpoint(d / "phi", "CLIPTextModelWithProjection")
-    enc = phi if cfg.text.encoder == "clip" else load_checkpoint(d / "t5", "T5EncoderModel")
+    enc_tok = None
+    if cfg.text.encoder == "minilm":
+        from svm_jax.text import minilm
+
+        enc, enc_tok = minilm.load_model(dtype=cfg.text.dtype), minilm.load_tokenizer()
+    elif cfg.text.encoder == "clip":
+        enc = phi
+    else:
+        if not (d / "t5").exists():
+            raise TrainingError(f"{d / 't5'} is missing: run the text phase first")
+        enc = load_checkpoint(d / "t5", "T5EncoderModel")
     eg, ep = nnx.split(enc)
     pg, pp = nnx.split(phi)
-    return TextStack(tok, eg, ep, pg, pp)
+    return TextStack(tok, eg, ep, pg, pp, enc_tok)
 
 
 def load_summarizer(run_root: Path, cfg: Config):

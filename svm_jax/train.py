@@ -317,6 +317,10 @@ def phase_text(run: Run) -> dict:
     save_checkpoint(phi, out / "phi")
     if cfg.text.encoder == "t5":
         save_checkpoint(build_encoder(cfg.text, "t5", rngs=nnx.Rngs(cfg.seed + 12)), out / "t5")
+    if cfg.text.encoder == "minilm":  # read from its package; the run records which one
+        from svm_jax.text import minilm
+
+        (out / "encoder.json").write_text(json.dumps(minilm.describe(), indent=1) + "\n")
     return summary | {"seconds": round(time.time() - t0, 1)}
 
 

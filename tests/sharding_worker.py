@@ -167,7 +167,7 @@ def cotrl(out: Path) -> None:
     """The CoT-RL step (MJX) with B = 4 worlds on 1 device and on 4 (slow: 2 MJX compiles)."""
     from svm_jax.cotrl import ppo, reward, summarizer, train_step
     from svm_jax.env import language, tabletop
-    from svm_jax.text import build_encoder, train_tokenizer
+    from svm_jax.text import build_encoder, instruction_tokenizer, train_tokenizer
 
     tiny = config_lib.get_preset("tiny")
     cfg = config_lib.apply_overrides(tiny, [
@@ -180,8 +180,9 @@ def cotrl(out: Path) -> None:
     pg, pp = nnx.split(build(cfg, fast_rngs(0)))
     sg, sp = nnx.split(summarizer.build(cfg, fast_rngs(1)))
     fg, fp = nnx.split(reward.build_phi(cfg, fast_rngs(2)))
-    tg, tp = nnx.split(build_encoder(cfg.text, "t5", rngs=fast_rngs(3)))
-    tables = train_step.frozen_tables(tg, tp, fg, fp, tok, env.bank.instructions, 16)
+    tg, tp = nnx.split(build_encoder(cfg.text, rngs=fast_rngs(3)))  # the default, MiniLM
+    text_tok = instruction_tokenizer(cfg.text)
+    tables = train_step.frozen_tables(tg, tp, fg, fp, tok, env.bank.instructions, 16, text_tok)
     frozen = jax.device_get(train_step.Frozen(*tables, sp, fp))
     tx = ppo.make_optimizer(cfg.cotrl)
     pp = jax.device_get(pp)

@@ -14,7 +14,7 @@ from svm_jax.env import language
 from svm_jax.models import build
 from svm_jax.models.fusion import Gates
 from svm_jax.models.testing import fast_rngs
-from svm_jax.text import build_encoder, train_tokenizer
+from svm_jax.text import build_encoder, instruction_tokenizer, train_tokenizer
 
 _TINY = get_preset("tiny")
 CFG = replace(
@@ -36,8 +36,9 @@ def parts(tmp_path_factory):
     pg, pp = nnx.split(build(CFG, fast_rngs(0)))
     sg, sp = nnx.split(summarizer.build(CFG, fast_rngs(1)))
     fg, fp = nnx.split(reward.build_phi(CFG, fast_rngs(2)))
-    tg, tp = nnx.split(build_encoder(CFG.text, "t5", rngs=fast_rngs(3)))
-    tables = train_step.frozen_tables(tg, tp, fg, fp, tok, env.bank.instructions, 16)
+    tg, tp = nnx.split(build_encoder(CFG.text, rngs=fast_rngs(3)))  # the default, MiniLM
+    text_tok = instruction_tokenizer(CFG.text)
+    tables = train_step.frozen_tables(tg, tp, fg, fp, tok, env.bank.instructions, 16, text_tok)
     frozen = train_step.Frozen(*tables, sp, fp)
     return env, pg, pp, sg, fg, frozen
 

@@ -47,7 +47,7 @@ from svm_jax.agent import TextStack, instruction_table, policy_actor
 from svm_jax.cotrl import ppo, refine, reward, summarizer, train_step
 from svm_jax.env import language, tabletop
 from svm_jax.models import build
-from svm_jax.text import build_encoder, train_tokenizer
+from svm_jax.text import build_encoder, instruction_tokenizer, train_tokenizer
 
 
 def _median_ms(fn, reps: int) -> float:
@@ -105,7 +105,9 @@ def main(argv: list[str]) -> None:
     fg, fp = nnx.split(reward.build_phi(cfg, nnx.Rngs(2)))
     tg, tp = nnx.split(build_encoder(cfg.text, rngs=nnx.Rngs(3)))
     table = instruction_table(
-        TextStack(tok, tg, tp, fg, fp), env.bank.instructions, cfg.text.max_len
+        TextStack(tok, tg, tp, fg, fp, instruction_tokenizer(cfg.text)),
+        env.bank.instructions,
+        cfg.text.max_len,
     )
     frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, fp)
     tx = ppo.make_optimizer(c)

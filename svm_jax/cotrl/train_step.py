@@ -60,14 +60,20 @@ def frozen_tables(
     tok: Any,
     instructions: list[str],
     max_len: int,
+    text_tok: Any = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Host side: T tokens [N, L, d], mask [N, L] and phi goal embeddings [N, d_proj]."""
+    """Host side: T tokens [N, L, d], mask [N, L] and phi goal embeddings [N, d_proj].
+
+    ``tok`` tokenizes for phi, ``text_tok`` for T (None: ``tok``); the mask is T's.
+    """
     from svm_jax.text import encode
     from svm_jax.text.api import encode_text
 
     ids, mask = (jnp.asarray(a) for a in encode(tok, instructions, max_len))
-    tokens, _ = jax.jit(encode_text, static_argnums=0)(text_graphdef, text_params, ids, mask)
     goal = jax.jit(reward.embed, static_argnums=0)(phi_graphdef, phi_params, ids, mask)
+    if text_tok is not None:
+        ids, mask = (jnp.asarray(a) for a in encode(text_tok, instructions, max_len))
+    tokens, _ = jax.jit(encode_text, static_argnums=0)(text_graphdef, text_params, ids, mask)
     return tokens, mask.astype(jnp.float32), goal
 
 

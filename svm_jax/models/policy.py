@@ -153,7 +153,7 @@ class Policy(nnx.Module):
             d=m.d_model,
             d_rgb=m.vit_width,
             d_depth=self.resnet.out_features,
-            d_text=cfg.text.d_model,
+            d_text=cfg.text.instruction_width,
             grid=self.grid,
             num_layers=m.fusion_layers,
             num_heads=m.fusion_heads,

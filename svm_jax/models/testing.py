@@ -59,7 +59,7 @@ def random_obs(seed: int, cfg: Config, lead: tuple[int, ...], n_present: int = -
 def random_text(seed: int, cfg: Config, batch: int, length: int = 8) -> tuple[jax.Array, jax.Array]:
     """Text tokens [B, L, d_text] and a mask [B, L] with the last quarter padded."""
     rng = np.random.default_rng(seed)
-    tokens = jnp.asarray(rng.normal(size=(batch, length, cfg.text.d_model)), jnp.float32)
+    tokens = jnp.asarray(rng.normal(size=(batch, length, cfg.text.instruction_width)), jnp.float32)
     valid = (np.arange(length) < length - length // 4).astype(np.float32)
     return tokens, jnp.asarray(np.broadcast_to(valid, (batch, length)))
 

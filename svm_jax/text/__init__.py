@@ -10,6 +10,7 @@ from svm_jax.text.api import (
     build_seq2seq,
     encode_text,
     generate,
+    instruction_tokenizer,
     normalized_embedding,
     pooled_embedding,
 )
@@ -33,6 +34,7 @@ __all__ = [
     "T5ForConditionalGeneration",
     "T5ModelConfig",
     "build_encoder",
+    "instruction_tokenizer",
     "build_seq2seq",
     "encode",
     "encode_text",

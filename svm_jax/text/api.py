@@ -52,6 +52,12 @@ def build_encoder(cfg: TextConfig, kind: str | None = None, *, rngs: nnx.Rngs) -
     raise ValueError(f"unknown text encoder kind {kind!r}; known: {ENCODER_KINDS}")
 
 
+def instruction_tokenizer(cfg: TextConfig, kind: str | None = None):
+    """The tokenizer an encoder of ``build_encoder(cfg, kind)`` reads: all-MiniLM-L6-v2's
+    WordPiece one for "minilm", None for the others (they read the run's tokenizer)."""
+    return minilm.load_tokenizer() if (kind or cfg.encoder) == "minilm" else None
+
+
 def build_seq2seq(cfg: TextConfig, *, rngs: nnx.Rngs) -> T5ForConditionalGeneration:
     """A T5 encoder-decoder (the summarizer's text decoder): ``cfg.t5_dir`` or random."""
     if cfg.t5_dir:
