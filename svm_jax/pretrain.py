@@ -29,6 +29,7 @@ from svm_jax import sharding
 from svm_jax.config import Config
 from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
 from svm_jax.models.fusion import Gates
+from svm_jax.models.normalize import decay_mask
 from svm_jax.models.policy import gaussian_log_prob
 
 
@@ -95,7 +96,8 @@ def chunk_targets(actions: jax.Array, valid: jax.Array, h: int) -> tuple[jax.Arr
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
-    """AdamW at train.bc_lr with global-norm clipping (cotrl.max_grad_norm).
+    """AdamW at train.bc_lr with global-norm clipping (cotrl.max_grad_norm); weight
+    decay skips the normalisation statistics (no gradient reaches them).
 
     The learning rate lives in the optimizer state (``inject_hyperparams``), not
     in the compiled program: runs that differ only in it share one executable
@@ -103,8 +105,8 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     """
     return optax.chain(
         optax.clip_by_global_norm(cfg.cotrl.max_grad_norm),
-        optax.inject_hyperparams(optax.adamw)(
-            learning_rate=cfg.train.bc_lr, weight_decay=cfg.cotrl.weight_decay
+        optax.inject_hyperparams(optax.adamw, static_args=("mask",))(
+            learning_rate=cfg.train.bc_lr, weight_decay=cfg.cotrl.weight_decay, mask=decay_mask
         ),
     )
 

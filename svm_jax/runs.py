@@ -73,6 +73,13 @@ def load_policy(
             continue
         ck = PhaseCheckpoints(Path(run_root) / "ckpt" / phase)
         if ck.latest_step() is not None:
-            state, _ = ck.restore({"params": params}, which)
+            try:
+                state, _ = ck.restore({"params": params}, which)
+            except (ValueError, KeyError, TypeError) as e:
+                raise TrainingError(
+                    f"{run_root}/ckpt/{phase}: its parameters do not fit this policy "
+                    f"(a checkpoint from another config or an older svm_jax, e.g. one "
+                    f"without the normalisation statistics): {str(e)[:300]}"
+                ) from None
             return g, state["params"]
     raise TrainingError(f"{run_root}: no policy checkpoint under ckpt/{{{','.join(phases)}}}")

@@ -28,14 +28,15 @@ from svm_jax import agent, pretrain
 from svm_jax.config import Config
 from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
 from svm_jax.env import rollout
-from svm_jax.models import build
+from svm_jax.models import build, normalize
 from svm_jax.models.fusion import Gates
 
 
 class DemoArrays(NamedTuple):
     """Demonstrations on device. obs fields [N, T, ...] (rgb uint8, depth float16 as stored);
     actions [N, T, 7]; valid [N, T]; text tokens [N, L, d], mask [N, L]; weight [N]
-    (1 for the successful episodes, the ones trained on)."""
+    (1 for the successful episodes, the ones trained on); norm: their normalisation
+    statistics (``normalize.statistics``, as arrays), which every init starts from."""
 
     obs: PolicyObs
     actions: jax.Array
@@ -43,6 +44,7 @@ class DemoArrays(NamedTuple):
     text_tokens: jax.Array
     text_mask: jax.Array
     weight: jax.Array
+    norm: dict
 
 
 def device_demos(data: dict[str, np.ndarray], table: Any) -> DemoArrays:
@@ -52,7 +54,8 @@ def device_demos(data: dict[str, np.ndarray], table: Any) -> DemoArrays:
     obs = PolicyObs(*(jnp.asarray(data[k]) for k in POLICY_OBS))
     return DemoArrays(obs, jnp.asarray(data["actions"], jnp.float32),
                       jnp.asarray(data["valid"], jnp.float32), jnp.asarray(table.tokens),
-                      jnp.asarray(table.mask), jnp.asarray(data["success"] > 0, jnp.float32))  # fmt: skip
+                      jnp.asarray(table.mask), jnp.asarray(data["success"] > 0, jnp.float32),
+                      normalize.as_arrays(normalize.statistics(data)))  # fmt: skip
 
 
 def sample_batch(demos: DemoArrays, key: jax.Array, batch: int, window: int) -> pretrain.BCBatch:
@@ -92,7 +95,7 @@ def make_pretrain(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None)
 
     def train(key: jax.Array, gates: Gates, demos: DemoArrays):
         k_init, k_batch = jax.random.split(key)
-        params = init_params(cfg, k_init)
+        params = normalize.with_statistics(init_params(cfg, k_init), demos.norm)
 
         def update(carry, i):
             params, opt = carry

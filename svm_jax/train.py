@@ -431,11 +431,14 @@ def phase_pretrain(run: Run, text) -> dict:
     """Eq. 6 on the demonstrations (teacher forcing, parallel decoder)."""
     from svm_jax import pretrain
     from svm_jax.data import demos
-    from svm_jax.models import build
+    from svm_jax.models import build, normalize
 
     cfg, t = run.cfg, run.cfg.train
     data, table = _demo_tables(run, text)
+    stats = normalize.statistics(data)  # a function of the demonstrations: same on resume
+    normalize.save(run.root / "normalization.json", stats)
     g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
+    params = normalize.with_statistics(params, stats)
     tx = pretrain.make_optimizer(cfg)
     step = pretrain.make_bc_step(cfg, g, tx, run.mesh)
 

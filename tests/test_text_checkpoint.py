@@ -43,7 +43,7 @@ def test_build_encoder_loads_the_configured_checkpoint_dir(tmp_path):
     model = api.build_encoder(CFG, "t5", rngs=nnx.Rngs(1))
     save_checkpoint(model, tmp_path)
     loaded = api.build_encoder(
-        TextConfig(t5_dir=str(tmp_path)), rngs=nnx.Rngs(5)
+        TextConfig(encoder="t5", t5_dir=str(tmp_path)), rngs=nnx.Rngs(5)
     )  # sizes come from config.json, not from TextConfig
     ids, mask = _ids()
     np.testing.assert_array_equal(np.asarray(model.encode(ids, mask)), loaded.encode(ids, mask))

@@ -116,6 +116,16 @@ def test_resume_after_kill_9_matches_an_uninterrupted_run(tmp_path, prepared, ca
     assert [r["step"] for r in mb] == [1, 2, 3, 4]
     for x, y in zip(ma, mb, strict=True):  # CPU: bitwise the same computation
         assert x == y, (x, y)
+    # the demonstrations' normalisation statistics: in the run directory and the checkpoint
+    from svm_jax.models import normalize
+    from svm_jax.runs import load_policy
+
+    stats = normalize.load(b / "normalization.json")
+    cfg = config_lib.from_dict(json.loads((b / "config.json").read_text()))
+    _, params = load_policy(b, cfg)
+    for f in normalize.FIELDS:
+        np.testing.assert_allclose(params["norm"][f]["std"][...], stats[f]["std"], rtol=1e-6)
+    assert np.asarray(stats["depth"]["std"]).min() > 0.01  # depth in metres varies
 
 
 def test_nan_loss_stops_naming_phase_and_step_and_keeps_the_checkpoint(tmp_path, prepared, cache):

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from svm_jax.config import CotrlConfig
+from svm_jax.models.normalize import decay_mask
 
 
 def compute_gae(
@@ -141,8 +142,9 @@ def ppo_loss(
 
 
 def make_optimizer(cfg: CotrlConfig) -> optax.GradientTransformation:
-    """Global-norm clipping (1.0), then AdamW (3e-4): the paper's optimiser."""
+    """Global-norm clipping (1.0), then AdamW (3e-4): the paper's optimiser. Weight decay
+    skips the policy's normalisation statistics (``normalize.decay_mask``)."""
     return optax.chain(
         optax.clip_by_global_norm(cfg.max_grad_norm),
-        optax.adamw(cfg.lr, weight_decay=cfg.weight_decay),
+        optax.adamw(cfg.lr, weight_decay=cfg.weight_decay, mask=decay_mask),
     )

@@ -1,8 +1,11 @@
 """Cross-modal fusion (eq. 4) and the per-step decoder input x_t.
 
-Tokens X = [V_RGB (N) | V_Depth (N) | E_B (K) | E_P (K*K)], each modality
+Tokens X = [V_RGB (N) | V_Depth (N) | O (K) | E_P (K*K)], each modality
 projected to d and tagged with a learned type embedding (grid tokens also share a
-learned 2-D position embedding). H = Attn(X, T): pre-LN blocks of masked
+learned 2-D position embedding). O are object tokens: slot k's box token E_B,
+the mean of its pair tokens E_P(k, .), and the RGB and depth features pooled inside
+its box (RoIAlign on the ViT grid and the ResNet map, ``geometry.roi_align``), as a
+detector's crop would give them. H = Attn(X, T): pre-LN blocks of masked
 self-attention over X, cross-attention from X to the text tokens T, and an MLP.
 
 The step input x_t pools H with the paper's modality-specific gates:
@@ -10,6 +13,9 @@ The step input x_t pools H with the paper's modality-specific gates:
 * instruction-guided text attention: a learned query, shifted by the masked mean
   of the instruction, attends over the text tokens (so content words such as
   "push" / "rotate" can dominate the pooled instruction vector);
+* instruction-guided object pooling: a learned query, shifted by the pooled
+  instruction, attends over the object tokens of H (which object the instruction
+  names);
 * instruction-guided visual pooling: a learned query, shifted by that pooled
   instruction, attends over H; spatial tokens (depth, boxes, poses) get their
   softmax weight multiplied by alpha_geo (a learned scalar, > 0, initialised
@@ -30,6 +36,10 @@ import jax.numpy as jnp
 from flax import nnx
 
 from svm_jax.models.layers import MLP, MultiHeadAttention, zero_masked
+
+TOKEN_KINDS = ("rgb", "depth", "object", "pair")
+"""The kinds of fused token, in order (``Fusion.tokens``' kinds index it)."""
+OBJECT = TOKEN_KINDS.index("object")
 
 
 class Gates(NamedTuple):
@@ -109,35 +119,42 @@ class StepInput(nnx.Module):
         self.text_query = nnx.Param(init(rngs.params(), (1, 1, d)))
         self.text_ctx = nnx.Linear(d, d, rngs=rngs)
         self.text_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
+        self.obj_query = nnx.Param(init(rngs.params(), (1, 1, d)))
+        self.obj_ctx = nnx.Linear(d, d, rngs=rngs)
+        self.obj_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
         self.vis_query = nnx.Param(init(rngs.params(), (1, 1, d)))
         self.vis_ctx = nnx.Linear(d, d, rngs=rngs)
         self.vis_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
         self.log_alpha_geo = nnx.Param(jnp.asarray(math.log(alpha_geo), jnp.float32))
         self.proprio = MLP((proprio_dim, d, d), rngs=rngs)
         self.prev_action = nnx.Linear(action_dim, d, rngs=rngs)
-        self.ln = nnx.LayerNorm(4 * d, rngs=rngs)
-        self.out = nnx.Linear(4 * d, d, rngs=rngs)
+        self.ln = nnx.LayerNorm(5 * d, rngs=rngs)
+        self.out = nnx.Linear(5 * d, d, rngs=rngs)
 
     def __call__(
         self,
         h: jax.Array,
         h_mask: jax.Array,
-        spatial: jax.Array,
+        kinds: jax.Array,
         text: jax.Array,
         text_mask: jax.Array,
         proprio: jax.Array,
         prev_action: jax.Array,
     ) -> jax.Array:
-        """h: [B, M, d]; h_mask: bool [B, M]; spatial: [M] 1 for depth/box/pose tokens;
-        text: [B, L, d]; text_mask: bool [B, L]; proprio: [B, P]; prev_action: [B, 7].
-        Returns x_t: [B, d]."""
+        """h: [B, M, d]; h_mask: bool [B, M]; kinds: [M] token kinds (``TOKEN_KINDS``:
+        depth, object and pair tokens are spatial); text: [B, L, d]; text_mask: bool
+        [B, L]; proprio: [B, P]; prev_action: [B, 7]. Returns x_t: [B, d]."""
         b = h.shape[0]
+        spatial = (kinds > 0).astype(h.dtype)
         q_t = self.text_query[...] + self.text_ctx(masked_mean(text, text_mask))[:, None]
         t_pool = self.text_pool(q_t, text, text_mask[:, None, :])
+        q_o = self.obj_query[...] + self.obj_ctx(t_pool)
+        o_pool = self.obj_pool(q_o, h, (h_mask & (kinds == OBJECT))[:, None, :])
         q_v = self.vis_query[...] + self.vis_ctx(t_pool)
         bias = jnp.broadcast_to(spatial * self.log_alpha_geo[...], (b, spatial.shape[0]))
         v_pool = self.vis_pool(q_v, h, h_mask[:, None, :], logit_bias=bias)
-        feats = [v_pool[:, 0], t_pool[:, 0], self.proprio(proprio), self.prev_action(prev_action)]
+        feats = [v_pool[:, 0], o_pool[:, 0], t_pool[:, 0], self.proprio(proprio),
+                 self.prev_action(prev_action)]  # fmt: skip
         return self.out(self.ln(jnp.concatenate(feats, axis=-1)))
 
 
@@ -165,6 +182,9 @@ class Fusion(nnx.Module):
         self.depth_proj = nnx.Linear(d_depth, d, rngs=rngs)
         self.text_proj = nnx.Linear(d_text, d, rngs=rngs)
         self.text_ln = nnx.LayerNorm(d, rngs=rngs)
+        self.obj_rgb = nnx.Linear(d_rgb, d, rngs=rngs)
+        self.obj_depth = nnx.Linear(d_depth, d, rngs=rngs)
+        self.obj_pairs = nnx.Linear(d, d, rngs=rngs)
         self.grid_pos = nnx.Param(init(rngs.params(), (1, grid * grid, d)))
         self.type_embed = nnx.Param(init(rngs.params(), (4, d)))
         self.blocks = nnx.List(
@@ -173,30 +193,45 @@ class Fusion(nnx.Module):
         self.ln = nnx.LayerNorm(d, rngs=rngs)
         self.step_input = StepInput(d, num_heads, proprio_dim, action_dim, alpha_geo, rngs=rngs)
 
+    def objects(
+        self,
+        e_b: jax.Array,
+        pairs: jax.Array,
+        roi_rgb: jax.Array,
+        roi_depth: jax.Array,
+        depth_on: jax.Array,
+    ) -> jax.Array:
+        """Object tokens O [B, K, d]: box token e_b [B, K, d] + its pooled pair tokens
+        [B, K, d] + RGB [B, K, d_rgb] and depth [B, K, d_depth] features inside its box;
+        depth_on [B] = False drops the depth part (the depth gate)."""
+        depth = self.obj_depth(roi_depth) * depth_on[:, None, None].astype(e_b.dtype)
+        return e_b + self.obj_pairs(pairs) + self.obj_rgb(roi_rgb) + depth
+
     def tokens(
         self,
         v_rgb: jax.Array,
         v_depth: jax.Array,
-        e_b: jax.Array,
+        objects: jax.Array,
         e_p: jax.Array,
         masks: tuple[jax.Array, jax.Array, jax.Array],
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Concatenated tokens X [B, M, d], mask bool [B, M], spatial flag [M]."""
+        """Concatenated tokens X [B, M, d], mask bool [B, M], kinds [M] (``TOKEN_KINDS``)."""
         depth_on, box_on, pair_on = masks
         b, n = v_rgb.shape[:2]
         te = self.type_embed[...]
         parts = [
             self.rgb_proj(v_rgb) + self.grid_pos[...] + te[0],
             self.depth_proj(v_depth) + self.grid_pos[...] + te[1],
-            e_b + te[2],
+            objects + te[2],
             e_p + te[3],
         ]
         mask = jnp.concatenate(
             [jnp.ones((b, n), bool), jnp.broadcast_to(depth_on[:, None], (b, n)), box_on, pair_on],
             axis=1,
         )
-        spatial = jnp.concatenate([jnp.zeros((n,)), jnp.ones((mask.shape[1] - n,))])
-        return zero_masked(jnp.concatenate(parts, axis=1), mask), mask, spatial
+        sizes = (n, n, objects.shape[1], e_p.shape[1])
+        kinds = jnp.concatenate([jnp.full((s,), i, jnp.int32) for i, s in enumerate(sizes)])
+        return zero_masked(jnp.concatenate(parts, axis=1), mask), mask, kinds
 
     def __call__(
         self,

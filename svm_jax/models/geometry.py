@@ -26,6 +26,40 @@ def pair_mask(box_mask: jax.Array) -> jax.Array:
     return m.reshape(m.shape[0], k * k)
 
 
+def roi_align(fmap: jax.Array, boxes: jax.Array, samples: int = 2) -> jax.Array:
+    """RoIAlign: the mean of ``samples`` x ``samples`` bilinear samples of a feature map
+    inside each box (a detector's crop, pooled).
+
+    fmap: [B, h, w, C] (row 0 at the image's top); boxes: [B, K, 4] normalised
+    (x_min, y_min, x_max, y_max), x to the right, y down. Sample points sit at the
+    centres of a samples x samples lattice over the box; pixel i's centre is at
+    (i + 0.5) / w, and points beyond the outer centres take the edge value.
+    Returns [B, K, C].
+    """
+    b, h, w, _ = fmap.shape
+    t = (jnp.arange(samples, dtype=boxes.dtype) + 0.5) / samples
+    lerp = lambda lo, hi: lo[..., None] + t * (hi - lo)[..., None]  # [B, K, S]
+    px = jnp.clip(lerp(boxes[..., 0], boxes[..., 2]) * w - 0.5, 0.0, w - 1.0)
+    py = jnp.clip(lerp(boxes[..., 1], boxes[..., 3]) * h - 0.5, 0.0, h - 1.0)
+    x0, y0 = jnp.floor(px), jnp.floor(py)
+    fx, fy = (px - x0)[..., None, :, None], (py - y0)[..., :, None, None]  # [B, K, S, S, 1]
+    x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+    x1, y1 = jnp.minimum(x0 + 1, w - 1), jnp.minimum(y0 + 1, h - 1)
+    bi = jnp.arange(b)[:, None, None, None]
+    at = lambda y, x: fmap[bi, y[..., :, None], x[..., None, :]]  # [B, K, S(y), S(x), C]
+    top = at(y0, x0) * (1 - fx) + at(y0, x1) * fx
+    bottom = at(y1, x0) * (1 - fx) + at(y1, x1) * fx
+    return jnp.mean(top * (1 - fy) + bottom * fy, axis=(2, 3))
+
+
+def pooled_pairs(e_p: jax.Array, m_p: jax.Array, k: int) -> jax.Array:
+    """Each object's relations: the masked mean over j of pair tokens (i, j).
+    e_p: [B, K*K, d]; m_p: [B, K*K] -> [B, K, d] (zeros for an object with none)."""
+    b, _, d = e_p.shape
+    e, m = e_p.reshape(b, k, k, d), m_p.reshape(b, k, k, 1).astype(e_p.dtype)
+    return jnp.sum(e * m, axis=2) / jnp.maximum(jnp.sum(m, axis=2), 1.0)
+
+
 class GeometryEncoder(nnx.Module):
     """(boxes [B,K,4], poses [B,K,K,4], box_mask [B,K]) -> tokens [B, K + K*K, d], mask."""
 

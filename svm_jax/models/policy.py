@@ -29,13 +29,14 @@ from flax import nnx
 
 from svm_jax.config import PROPRIO_DIM, Config
 from svm_jax.models.fusion import Fusion, Gates, modality_masks
-from svm_jax.models.geometry import GeometryEncoder
+from svm_jax.models.geometry import GeometryEncoder, pooled_pairs, roi_align
 from svm_jax.models.mamba import MambaDecoder
+from svm_jax.models.normalize import Normalizer
 from svm_jax.models.resnet import DilatedResNet18
 from svm_jax.models.transformer import TransformerDecoder
 from svm_jax.models.vit import ViT, grid_tokens
 
-COMPONENTS = ("vit", "resnet", "geometry", "fusion", "decoder", "heads")
+COMPONENTS = ("norm", "vit", "resnet", "geometry", "fusion", "decoder", "heads")
 """Top-level submodules of Policy, in data-flow order (used by bench.params)."""
 
 _OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
@@ -170,20 +171,37 @@ class Policy(nnx.Module):
             m.d_model, m.action_dim, m.log_std_init, m.log_std_min, m.log_std_max,
             m.action_chunk, m.chunk_ensemble, rngs=rngs,
         )  # fmt: skip
+        self.norm = Normalizer(PROPRIO_DIM, m.action_dim)  # identity until pretraining sets it
+
+    def _out(self, y: jax.Array) -> PolicyOut:
+        """Heads in action units (``norm``'s action statistics)."""
+        out = self.heads(y)
+        mean, log_std, chunk = self.norm.actions_out(out.mean, out.log_std, out.chunk)
+        return out._replace(mean=mean, log_std=log_std, chunk=chunk)
 
     def fused_tokens(
         self, obs: Any, text_tokens: jax.Array, text_mask: jax.Array, gates: Gates
     ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-        """H [B, M, d] with M = 2N + K + K^2, its mask bool [B, M], spatial flags [M],
-        and the projected text [B, L, d]."""
+        """H [B, M, d] with M = 2N + K + K^2, its mask bool [B, M], token kinds [M]
+        (``fusion.TOKEN_KINDS``), and the projected text [B, L, d]. ``obs`` in the
+        env's units."""
+        return self._fused_tokens(self.norm.obs(_as_obs(obs)), text_tokens, text_mask, gates)
+
+    def _fused_tokens(self, obs, text_tokens, text_mask, gates):
         v_rgb = self.vit(obs.rgb)
-        v_depth = grid_tokens(self.resnet(obs.depth), self.grid)
+        fmap = self.resnet(obs.depth)
+        v_depth = grid_tokens(fmap, self.grid)
         e_b, m_b, e_p, m_p = self.geometry(obs.boxes, obs.poses, obs.box_mask)
-        masks = modality_masks(gates, m_b, m_p, v_rgb.shape[0])
-        x, mask, spatial = self.fusion.tokens(v_rgb, v_depth, e_b, e_p, masks)
+        b, k = m_b.shape
+        masks = modality_masks(gates, m_b, m_p, b)
+        roi_rgb = roi_align(v_rgb.reshape(b, self.grid, self.grid, -1), obs.boxes)
+        roi_depth = roi_align(fmap, obs.boxes)
+        pairs = pooled_pairs(e_p, masks[2], k)
+        objects = self.fusion.objects(e_b, pairs, roi_rgb, roi_depth, masks[0])
+        x, mask, kinds = self.fusion.tokens(v_rgb, v_depth, objects, e_p, masks)
         text_mask = text_mask > 0.5
         h, text = self.fusion(x, mask, text_tokens, text_mask)
-        return h, mask, spatial, text
+        return h, mask, kinds, text
 
     def encode(
         self,
@@ -199,11 +217,14 @@ class Policy(nnx.Module):
         gates: Gates of [] or [B] arrays; prev_action: [B, 7] (None = zeros).
         Returns x_t: [B, d].
         """
-        h, mask, spatial, text = self.fused_tokens(obs, text_tokens, text_mask, gates)
+        obs = self.norm.obs(_as_obs(obs))
+        h, mask, kinds, text = self._fused_tokens(obs, text_tokens, text_mask, gates)
         if prev_action is None or not self.use_prev_action:  # off: the layer sees zeros
             prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
+        else:
+            prev_action = self.norm.action(prev_action)
         return self.fusion.step_input(
-            h, mask, spatial, text, text_mask > 0.5, obs.proprio, prev_action
+            h, mask, kinds, text, text_mask > 0.5, obs.proprio, prev_action
         )
 
     def encode_sequence(
@@ -229,7 +250,7 @@ class Policy(nnx.Module):
 
     def forward_sequence(self, x: jax.Array) -> PolicyOut:
         """Parallel decoder (training). x: [B, T, d] -> mean, log_std [B, T, 7]; value [B, T]."""
-        return self.heads(self.decoder(x))
+        return self._out(self.decoder(x))
 
     def init_carry(self, batch: int) -> Any:
         """Empty decoder state for closed-loop control (Mamba states or KV cache)."""
@@ -238,7 +259,7 @@ class Policy(nnx.Module):
     def step(self, carry: Any, x: jax.Array) -> tuple[Any, PolicyOut]:
         """One control step (recurrent Mamba / KV cache). x: [B, d] -> (carry, PolicyOut [B])."""
         carry, y = self.decoder.step(carry, x)
-        return carry, self.heads(y)
+        return carry, self._out(y)
 
     def reset_carry(self, carry: Any, done: jax.Array) -> Any:
         """Rows with done [B] = True get a fresh carry (episode boundaries inside a batch)."""
@@ -254,6 +275,11 @@ class _Obs(NamedTuple):
     box_mask: jax.Array
     poses: jax.Array
     proprio: jax.Array
+
+
+def _as_obs(obs: Any) -> _Obs:
+    """The six fields the policy reads, as one NamedTuple type (any Obs-like input)."""
+    return _Obs(**{f: getattr(obs, f) for f in _OBS_FIELDS})
 
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Policy:
