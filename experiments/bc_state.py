@@ -349,9 +349,8 @@ def relative_features(s, k: int):
     (position relative to the hand, sin/cos yaw, on-table), family, offset, row sign,
     chain slot."""
     xp = jnp if isinstance(s, jax.Array) else np
-    p = config_lib.PROPRIO_DIM
-    base = p + 6 * k
-    objs = s[..., p:base].reshape(*s.shape[:-1], k, 6)
+    lay = tabletop.state_layout(k)
+    objs = s[..., lay.objects].reshape(*s.shape[:-1], k, 6)
     ee = s[..., :3]
 
     def pick(one_hot):
@@ -359,10 +358,9 @@ def relative_features(s, k: int):
         o = xp.take_along_axis(objs, xp.broadcast_to(i, (*i.shape[:-1], 6)), -2)[..., 0, :]
         return [o[..., :3] - ee, o[..., 3:]]
 
-    a = pick(s[..., base + 5 : base + 5 + k])
-    b = pick(s[..., base + 5 + k : base + 5 + 2 * k])
-    rest = [s[..., base : base + 5], s[..., base + 5 + 2 * k :]]
-    return xp.concatenate([s[..., :p], *a, *b, *rest], -1)
+    a, b = pick(s[..., lay.a]), pick(s[..., lay.b])
+    rest = [s[..., lay.family], s[..., lay.offset.start :]]  # offset, row sign, chain slot
+    return xp.concatenate([s[..., lay.proprio], *a, *b, *rest], -1)
 
 
 def egocentric_features(s, k: int):
@@ -385,8 +383,7 @@ def nearfield_features(s, k: int):
     p = config_lib.PROPRIO_DIM
     r = relative_features(s, k)
     a, b = r[..., p : p + 3], r[..., p + 6 : p + 9]  # task object, reference: rel. to the hand
-    base = p + 6 * k + 5 + 2 * k
-    off = s[..., base : base + 3]
+    off = s[..., tabletop.state_layout(k).offset]
     z = a[..., 2:] + s[..., 2:3] - off[..., 2:]  # the object's height over its target height
     to_target = xp.concatenate([(b + off - a)[..., :2], z], -1)
     near = xp.tanh(xp.concatenate([a, to_target], -1) / NEAR_SCALE)

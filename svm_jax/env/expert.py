@@ -47,7 +47,6 @@ import mujoco
 import numpy as np
 from brax.envs.base import State
 
-from svm_jax.config import PROPRIO_DIM
 from svm_jax.env import bank as bank_lib
 from svm_jax.env import tabletop, tasks
 
@@ -178,10 +177,9 @@ class Expert:
     ) -> ExpertView:
         """The view rebuilt from a state-mode observation vector [D] alone, plus the
         episode's task spec and plan (``obs_mode="state"``; ``TabletopEnv._state_vector``)."""
-        k = len(self.env.catalogue)
-        p = PROPRIO_DIM
-        objs = obs[p : p + 6 * k].reshape(k, 6)
-        current = jnp.argmax(obs[-tasks.MAX_CHAIN :]).astype(jnp.int32)
+        lay = self.env.state_layout
+        objs = obs[lay.objects].reshape(-1, 6)
+        current = jnp.argmax(obs[lay.chain]).astype(jnp.int32)
         hand, hand_yaw = obs[:3], self._yaw_rel(obs[3:6])
         base, base_yaw = hand, hand_yaw
         if self.integrator:  # the commanded pose is in the proprioception

@@ -162,6 +162,30 @@ def rot_error(r_target: jax.Array, r: jax.Array) -> jax.Array:
     return w * jnp.where(th < 1e-4, 0.5, th / (2 * jnp.sin(th) + 1e-12))
 
 
+class StateLayout(NamedTuple):
+    """Where each part of a state-mode observation vector sits (``TabletopEnv._state_vector``),
+    for a catalogue of k objects: ``s[..., layout.objects]`` etc."""
+
+    proprio: slice  # PROPRIO_DIM columns (``TabletopEnv.proprio``)
+    objects: slice  # 6 per object: position, sin / cos yaw, on-table
+    family: slice  # one-hot of the current subtask's family (5)
+    a: slice  # one-hot of its object (k)
+    b: slice  # one-hot of its reference (k)
+    offset: slice  # its metric offset (3)
+    row_sign: slice  # (1)
+    chain: slice  # one-hot of the current subtask's index (tasks.MAX_CHAIN)
+    size: int
+
+
+def state_layout(k: int) -> StateLayout:
+    """The ``StateLayout`` of a catalogue of k objects."""
+    widths = (PROPRIO_DIM, 6 * k, 5, k, k, 3, 1, tasks.MAX_CHAIN)
+    ends = np.cumsum(widths)
+    return StateLayout(
+        *(slice(int(e - w), int(e)) for e, w in zip(ends, widths, strict=True)), int(ends[-1])
+    )
+
+
 def yaw_from_home(rot: jax.Array, home_rot: jax.Array) -> jax.Array:
     """[] yaw of a hand rotation [3, 3] about world z relative to the home one: the angle
     from home's first column to rot's, both projected on the table plane."""
@@ -282,8 +306,12 @@ class TabletopEnv(Env):
 
     @property
     def state_obs_size(self) -> int:
-        k = len(self.catalogue)
-        return PROPRIO_DIM + k * 6 + 5 + 2 * k + 3 + 1 + tasks.MAX_CHAIN
+        return self.state_layout.size
+
+    @property
+    def state_layout(self) -> StateLayout:
+        """Where each part of the state-mode observation vector sits."""
+        return state_layout(len(self.catalogue))
 
     @property
     def action_size(self) -> int:
@@ -514,7 +542,8 @@ class TabletopEnv(Env):
         return obs, ep
 
     def _state_vector(self, d: mjx.Data, ep: Episode, pos: jax.Array) -> jax.Array:
-        """proprio, object poses (pos, sin/cos yaw, on-table), the current task's encoding."""
+        """proprio, object poses (pos, sin/cos yaw, on-table), the current task's encoding,
+        in the order of ``state_layout``."""
         k = len(self.catalogue)
         yaw = _yaw_of(d.xquat[self.obj_body])
         objs = jnp.concatenate(
