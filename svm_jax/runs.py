@@ -34,6 +34,11 @@ def load_text(run_root: Path, cfg: Config):
         from svm_jax.text import minilm
 
         enc, enc_tok = minilm.load_model(dtype=cfg.text.dtype), minilm.load_tokenizer()
+        if enc.config.hidden_size != cfg.text.instruction_width:
+            raise TrainingError(
+                f"{minilm.NAME} is {enc.config.hidden_size} wide, the policy's text input "
+                f"{cfg.text.instruction_width} (config.MINILM_WIDTH)"
+            )
     elif cfg.text.encoder == "clip":
         enc = phi
     else:

@@ -61,7 +61,8 @@ def _stats(seed):
 
 
 def test_the_policy_normalises_inputs_and_denormalises_actions():
-    g, p0 = nnx.split(build(CFG, fast_rngs(0)))
+    cfg = replace(CFG, model=replace(CFG.model, prev_action=True))  # its input normalised too
+    g, p0 = nnx.split(build(cfg, fast_rngs(0)))
     stats = _stats(1)
     p1 = normalize.with_statistics(p0, stats)
     obs = random_obs(0, CFG, (2,), n_present=2)
@@ -78,9 +79,8 @@ def test_the_policy_normalises_inputs_and_denormalises_actions():
         x = pol.encode(o, tokens, mask, Gates.make(), pr)
         return pol.step(pol.init_carry(2), x)[1]
 
-    cfg_prev = CFG.model.prev_action
     out1 = run(p1, obs, prev)
-    out0 = run(p0, pre, z("action", prev) if cfg_prev else prev)
+    out0 = run(p0, pre, z("action", prev))
     np.testing.assert_allclose(out1.mean, a["action"][0] + a["action"][1] * out0.mean, atol=2e-5)
     np.testing.assert_allclose(out1.log_std, out0.log_std + np.log(a["action"][1]), atol=1e-5)
     np.testing.assert_allclose(out1.value, out0.value, atol=2e-5)
