@@ -1,7 +1,7 @@
 """The scripted expert's success per task family, on seen atomic tasks and long-horizon chains.
 
     python experiments/expert_table.py [--seen 256] [--long 64] [--batch 32]
-        [--controls integrator] [--hand-step 0.02] [--seed 1] [--preset tiny]
+        [--controls integrator] [--hand-step 0.02] [--seed 1] [--preset tiny] [--set FIELD=VALUE ...]
 
 Each split's episodes are drawn from the "train" task bank of seed ``--seed`` (the
 demonstrations' bank) and rolled out in batched MJX worlds with state observations.
@@ -31,7 +31,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import provenance  # noqa: E402
 
-from svm_jax.config import EnvConfig, get_preset  # noqa: E402
+from svm_jax.config import ConfigError, EnvConfig, env_overrides, get_preset  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
@@ -42,12 +42,16 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 def run_split(
     preset: str, control: str, split: str, episodes: int, batch: int, seed: int,
-    hand_step: float = EnvConfig.hand_step,
+    hand_step: float = EnvConfig.hand_step, overrides: dict | None = None,
 ):  # fmt: skip
     """Per-episode arrays: success, subtasks, n_subtasks, spatial_error_cm, length, mode,
     family (one rollout program, ``episodes / batch`` calls)."""
     cfg = dataclasses.replace(
-        get_preset(preset).env, obs_mode="state", control=control, hand_step=hand_step
+        get_preset(preset).env,
+        obs_mode="state",
+        control=control,
+        hand_step=hand_step,
+        **(overrides or {}),
     )
     env = tabletop.TabletopEnv(cfg, split, seed=seed, role="train")
     ex = expert_lib.Expert(env)
@@ -111,14 +115,29 @@ def main() -> None:
         default=EnvConfig.hand_step,
         help="EnvConfig.hand_step: metres per unit action under the hand controller",
     )
+    ap.add_argument(
+        "--set", nargs="*", default=[], metavar="FIELD=VALUE",
+        help="EnvConfig overrides, e.g. --set collide=arm substeps=5 physics_dt=0.01",
+    )  # fmt: skip
     ap.add_argument("--out", default="", help="stem (default experiments/results/expert_<preset>)")
     args = ap.parse_args()
+    try:
+        overrides = env_overrides(args.set)
+    except ConfigError as e:
+        ap.error(str(e))
     rows, walls = [], []
     for control in args.controls.split(","):
         for split, n in (("seen", args.seen), ("long_horizon", args.long)):
             if n:
                 res = run_split(
-                    args.preset, control, split, n, min(args.batch, n), args.seed, args.hand_step
+                    args.preset,
+                    control,
+                    split,
+                    n,
+                    min(args.batch, n),
+                    args.seed,
+                    args.hand_step,
+                    overrides,
                 )
                 rows += rows_of(res, control, split)
                 walls.append(f"{control} {split} {res['seconds']:.0f} s")
@@ -127,7 +146,8 @@ def main() -> None:
     cols = [c for c in rows[0] if c != "success"]
     md = [provenance.header("The scripted expert per task family", args.preset),
           f'- episodes from the "train" task bank of seed {args.seed}, state observations, '
-          f"batch {args.batch}; success [Wilson 95 %], the other columns mean ± 95 % "
+          f"batch {args.batch}{', EnvConfig ' + ' '.join(args.set) if args.set else ''}; "
+          f"success [Wilson 95 %], the other columns mean ± 95 % "
           "Student-t half-width; \"failures ended in\": the expert's mode at the last step",
           f"- wall (compile included): {'; '.join(walls)}", "",
           "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip

@@ -88,6 +88,14 @@ class EnvConfig:
     """Keep the Panda's visual meshes in the model (slower ray casting)."""
     camera_fovy: float = 58.0
     """Vertical field of view of the scene camera, degrees."""
+    collide: str = "hand"
+    """Which robot geoms collide: hand (the hand's two capsules and the finger pads, as
+    MuJoCo Playground's Panda tasks do; the other links pass through objects and table) |
+    arm (every link's capsule). BUILD_NOTES.md, "Physics cost", has the measurement."""
+    solver_iterations: int = 5
+    """Newton solver iterations per physics step."""
+    ls_iterations: int = 8
+    """Line-search iterations per solver iteration."""
     max_contact_points: int = 64
     """MJX contact cap (deepest kept); see BUILD_NOTES.md for the cost."""
     max_geom_pairs: int = 12
@@ -530,6 +538,22 @@ def field_type(path: str) -> Any:
     return kind
 
 
+def parse_value(path: str, text: str) -> Any:
+    """The value ``text`` parsed as the type of the dotted ``path`` ("env.substeps", "5")."""
+    return _parse(path, field_type(path), text)
+
+
+def env_overrides(items: list[str]) -> dict[str, Any]:
+    """EnvConfig fields from ``FIELD=VALUE`` strings (a script's ``--set``), parsed by type."""
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"{item!r}: expected FIELD=VALUE (an EnvConfig field)")
+        out[name] = parse_value(f"env.{name}", text)
+    return out
+
+
 def set_path(cfg: Any, path: str, value: Any) -> Any:
     """cfg with the dotted ``path`` set to ``value`` (already parsed)."""
     head, _, rest = path.partition(".")
@@ -557,6 +581,7 @@ _CHOICES = {
     "env.paraphrase": ("canonical", "train", "heldout"),
     "env.obs_mode": ("full", "state"),
     "env.control": ("hand", "integrator"),
+    "env.collide": ("hand", "arm"),
     "text.encoder": ("minilm", "t5", "clip"),
     "text.feed_forward": ("relu", "gated-gelu"),
     "model.decoder": ("mamba", "transformer"),

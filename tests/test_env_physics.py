@@ -341,3 +341,28 @@ def test_bench_env_smoke(capsys):
         if "env_steps_per_s" in r:
             assert r["env_steps_per_s"] > 0 and r["batch"] == 2
             assert r["physics_steps_per_s"] == pytest.approx(r["env_steps_per_s"] * r["substeps"])
+
+
+def _pair_bodies(m: mujoco.MjModel) -> set[str]:
+    from mujoco.mjx._src import collision_driver
+
+    names = set()
+    for g1, g2, _ in collision_driver.geom_pairs(m):
+        for g in (g1, g2):
+            names.add(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) or "world")
+    return names
+
+
+def test_only_the_hand_and_fingers_of_the_arm_collide_by_default():
+    """``collide="hand"``: no candidate pair names a link below the hand, and the
+    fingers' contacts share the objects' condim (one contact group); ``"arm"`` keeps them."""
+    hand = scene.build_model(EnvConfig(), "seen")
+    arm = scene.build_model(EnvConfig(collide="arm"), "seen")
+    links = {f"panda0_link{i}" for i in range(7)}
+    assert not _pair_bodies(hand) & links
+    assert _pair_bodies(arm) >= links - {"panda0_link0"} | {scene.HAND_BODY}
+    assert {scene.HAND_BODY, "panda0_leftfinger", "panda0_rightfinger"} <= _pair_bodies(hand)
+    colliding = (hand.geom_contype | hand.geom_conaffinity) > 0
+    assert set(hand.geom_condim[colliding]) == {3}
+    with pytest.raises(ValueError, match="collide"):
+        scene.build_model(EnvConfig(collide="links"), "seen")

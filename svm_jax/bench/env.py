@@ -35,6 +35,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 
+from svm_jax import config  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 
 WHAT = {"state": "physics", "full": "physics+render"}
@@ -103,6 +104,10 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--preset", default="tiny")
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--set", nargs="*", default=[], metavar="FIELD=VALUE",
+        help="EnvConfig overrides, e.g. --set collide=arm substeps=5 physics_dt=0.01",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     batches = [int(b) for b in args.batch.split(",")]
     modes = args.modes.split(",")
@@ -110,6 +115,10 @@ def main(argv: list[str]) -> None:
     if unknown:
         parser.error(f"unknown mode(s) {unknown}; known: {sorted(WHAT)}")
     overrides: dict[str, Any] = {"task_bank_size": 64}
+    try:
+        overrides |= config.env_overrides(args.set)
+    except config.ConfigError as e:
+        parser.error(str(e))
     if args.image_size:
         overrides["image_size"] = args.image_size
     envs = {
@@ -121,6 +130,7 @@ def main(argv: list[str]) -> None:
         "bench": "env", "split": args.split, "preset": args.preset,
         "device_kind": dev.device_kind, "platform": dev.platform, "jax_version": jax.__version__,
         "mujoco_version": mujoco.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "overrides": {k: v for k, v in overrides.items() if k != "task_bank_size"},
     }  # fmt: skip
     reset = jax.jit(reset_env.reset)
     key = jax.random.key(args.seed)

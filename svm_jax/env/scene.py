@@ -142,8 +142,21 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
     return m.reshape(3, 3)
 
 
-def _panda_from_gym(render_meshes: bool) -> mujoco.MjSpec:
-    """gymnasium-robotics' Franka with capsule collision geoms and mesh inertias."""
+HAND_BODY = "panda0_link7"
+"""The link that carries the hand: its capsules collide under ``collide="hand"``."""
+COLLIDE = ("hand", "arm")
+
+
+def _panda_from_gym(render_meshes: bool, collide: str = "hand") -> mujoco.MjSpec:
+    """gymnasium-robotics' Franka with capsule collision geoms and mesh inertias.
+
+    ``collide="hand"`` keeps contacts only for the hand's capsules and the finger pads,
+    as MuJoCo Playground's Panda tasks do: MJX lists every geom pair that passes the
+    contype / conaffinity filter and runs its collider each substep, so the arm links'
+    capsules were 237 of the seen model's 342 candidate pairs. ``"arm"``: every link.
+    """
+    if collide not in COLLIDE:
+        raise ValueError(f"EnvConfig.collide={collide!r}; known: {list(COLLIDE)}")
     spec = mujoco.MjSpec.from_string(_gym_franka_xml())
     ref = spec.copy().compile()
     for body in spec.bodies[1:]:
@@ -170,19 +183,20 @@ def _panda_from_gym(render_meshes: bool) -> mujoco.MjSpec:
             a, b, r = _fit_capsule(pts)
             body = geom.parent
             spec.delete(geom)
+            con = int(collide == "arm" or body.name == HAND_BODY)
             body.add_geom(
                 type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                 fromto=np.concatenate([a, b]),
                 size=[r, 0, 0],
-                contype=1,
-                conaffinity=1,
+                contype=con,
+                conaffinity=con,
                 group=3,
                 mass=0,
                 rgba=[0.5, 0.6, 0.7, 1],
             )
         elif not render_meshes:
             spec.delete(geom)
-    hand = next(b for b in spec.bodies if b.name == "panda0_link7")
+    hand = next(b for b in spec.bodies if b.name == HAND_BODY)
     hand.add_site(name=GRIP_SITE, pos=[0, 0, 0.1654 + 0.062], size=[0.005, 0, 0])
     # link1's parent link0 is welded to the world, which defeats MuJoCo's parent filter.
     spec.add_exclude(bodyname1="panda0_link0", bodyname2="panda0_link1")
@@ -205,6 +219,10 @@ def _replace_finger_capsules(spec: mujoco.MjSpec, body: mujoco.MjsBody) -> None:
         if geom.type == mujoco.mjtGeom.mjGEOM_CAPSULE:
             sign = np.sign(geom.fromto[1])
             spec.delete(geom)
+        elif geom.type == mujoco.mjtGeom.mjGEOM_BOX:
+            # the knuckle box (the class default is condim 6): condim 3 like every other
+            # geom, so MJX makes one contact group (4 pyramidal rows a contact, not 10)
+            geom.condim = 3
     body.add_geom(
         type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.012, 0.008, 0.02], pos=[0, sign * 0.009, 0.062],
         contype=1, conaffinity=0, condim=3, friction=[1.5, 0.01, 0.001], group=3,
@@ -285,11 +303,11 @@ def build_spec(cfg: EnvConfig, split: str) -> mujoco.MjSpec:
             raise FileNotFoundError(f"EnvConfig.panda_xml: no such file {cfg.panda_xml!r}")
         robot = mujoco.MjSpec.from_file(cfg.panda_xml)
     else:
-        robot = _panda_from_gym(cfg.render_meshes)
+        robot = _panda_from_gym(cfg.render_meshes, cfg.collide)
     spec = robot
     spec.option.timestep = cfg.physics_dt
-    spec.option.iterations = 6
-    spec.option.ls_iterations = 8
+    spec.option.iterations = cfg.solver_iterations
+    spec.option.ls_iterations = cfg.ls_iterations
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
     spec.add_material(name="default")  # mjx.ray needs at least one material
