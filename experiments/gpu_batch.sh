@@ -3,7 +3,8 @@
 # device call each: bash experiments/gpu_batch.sh 1|2|3
 #   1: the scripted expert at scale per family (seen 512 episodes, long-horizon 256 chains),
 #      both controllers (CONTROLS=integrator for the default one only)
-#   2: bench env (physics, physics + render) at batch 64 / 512 / 2048; bench train_step tiny
+#   2: bench env (physics, physics + render) at batch 64 / 512 / 2048; bench train_step tiny;
+#      ENV_ONLY=1 BATCH=... MODES=... for env rows alone (its lines also go to $OUT)
 #   3: bench train_step on the paper preset (the one-GPU baseline of issue 8)
 #   4: the tiny ablation sweep (Table 2) from a carried run directory: also carry runs/tiny-noprev
 #      (made by python -m svm_jax.train --run runs/tiny-noprev --phases demos,text,summarizer)
@@ -47,8 +48,13 @@ if [ "$part" = 1 ]; then
     --controls ${CONTROLS:-integrator,hand} --out "${OUT:-experiments/results}/expert_tiny_gpu"
 fi
 if [ "$part" = 2 ]; then
-  run 250 python3 -m svm_jax.bench env --batch 64,512,2048 --modes state,full
-  run 300 python3 -m svm_jax.bench train_step --preset tiny
+  # ENV_ONLY=1: the env rows alone, with the whole call's time (BATCH=512,2048,8192 MODES=state)
+  if [ -n "$ENV_ONLY" ]; then t=570; else t=250; fi
+  log="${OUT:-experiments/results}/bench_env_gpu.log"
+  echo "commit $(git rev-parse HEAD 2>/dev/null || echo "$SVM_JAX_COMMIT") $(date -u +%F\ %H:%M) UTC" > "$log"
+  run $t python3 -m svm_jax.bench env --batch ${BATCH:-64,512,2048} --modes ${MODES:-state,full} \
+    | tee -a "$log"
+  [ -z "$ENV_ONLY" ] && run 300 python3 -m svm_jax.bench train_step --preset tiny
 fi
 if [ "$part" = 3 ]; then
   run 550 python3 -m svm_jax.bench train_step --preset paper --no-best-of-k
