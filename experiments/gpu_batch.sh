@@ -51,7 +51,7 @@ if [ "$part" = 2 ]; then
   # ENV_ONLY=1: the env rows alone, with the whole call's time (BATCH=512,2048,8192 MODES=state)
   if [ -n "$ENV_ONLY" ]; then t=570; else t=250; fi
   log="${OUT:-experiments/results}/bench_env_gpu.log"
-  echo "commit $(git rev-parse HEAD 2>/dev/null || echo "$SVM_JAX_COMMIT") $(date -u +%F\ %H:%M) UTC" > "$log"
+  echo "commit ${SVM_JAX_COMMIT:-$(git rev-parse HEAD 2>/dev/null)} $(date -u +%F\ %H:%M) UTC" > "$log"
   run $t python3 -m svm_jax.bench env --batch ${BATCH:-64,512,2048} --modes ${MODES:-state,full} \
     | tee -a "$log"
   [ -z "$ENV_ONLY" ] && run 300 python3 -m svm_jax.bench train_step --preset tiny

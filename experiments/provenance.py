@@ -18,20 +18,22 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def commit() -> str:
-    """``git rev-parse HEAD`` of the repository (``+dirty`` with uncommitted changes). A
-    copy without its ``.git`` (a tree shipped to a remote machine) gives ``$SVM_JAX_COMMIT``
-    marked as such, else "unknown"."""
+    """``git rev-parse HEAD`` of the repository (``+dirty`` with uncommitted changes).
+    ``$SVM_JAX_COMMIT``, where set, names the commit of a tree shipped to a remote
+    machine and wins: such a copy's ``.git`` may be missing or older than its files.
+    Neither: "unknown"."""
     shipped = os.environ.get("SVM_JAX_COMMIT", "")
-    shipped = f"{shipped} (SVM_JAX_COMMIT: a copy without .git)" if shipped else "unknown"
+    if shipped:
+        return f"{shipped} (SVM_JAX_COMMIT: a shipped copy)"
     try:
         run = lambda *a: subprocess.run(["git", *a], cwd=REPO, capture_output=True, text=True)
         head = run("rev-parse", "HEAD").stdout.strip()
         if not head:
-            return shipped
+            return "unknown"
         dirty = run("status", "--porcelain", "--untracked-files=no").stdout.strip()
         return head + ("+dirty" if dirty else "")
     except OSError:
-        return shipped
+        return "unknown"
 
 
 def machine() -> str:

@@ -351,3 +351,15 @@ def test_bc_state_nearfield_features_add_the_task_objects_near_field():
     got = bc.nearfield_features(s, k)
     np.testing.assert_array_equal(got[:-6], bc.relative_features(s, k))
     np.testing.assert_allclose(got[-6:], near, atol=1e-4)
+
+
+def test_provenance_names_the_shipped_commit_over_a_stale_git(monkeypatch):
+    """A tree shipped to another machine may carry an older ``.git``: the commit the
+    sender names in ``$SVM_JAX_COMMIT`` wins; without it the header is git's HEAD."""
+    import re
+
+    provenance = _script("provenance")
+    monkeypatch.delenv("SVM_JAX_COMMIT", raising=False)
+    assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", provenance.commit())
+    monkeypatch.setenv("SVM_JAX_COMMIT", "ab" * 20)
+    assert provenance.commit().startswith("ab" * 20 + " (SVM_JAX_COMMIT")

@@ -14,8 +14,8 @@ and prints one JSON line:
 
 ``env_steps_per_s`` = B * steps / (median wall time of ``--reps`` runs, after one warm-up
 run); ``physics_steps_per_s`` = that * ``substeps``; ``compile_s`` = lowering + XLA compile
-of the program. The initial states come from one jitted (unbatched) ``reset`` per key,
-compiled once and reported in the first line (``what=reset``).
+of the program. The initial states come from one jitted, vmapped ``reset``,
+compiled once for ``RESET_CHUNK`` worlds and reported in the first line (``what=reset``).
 """
 
 from __future__ import annotations
@@ -56,12 +56,20 @@ def make_rollout(env: tabletop.TabletopEnv):
     return rollout
 
 
+RESET_CHUNK = 64
+"""Worlds per call of the batched reset: one compiled program for every batch size (a
+Python loop of unbatched resets took minutes at batch 8192 on a GPU)."""
+
+
 def initial_states(env: tabletop.TabletopEnv, reset: Any, keys: jax.Array, obs_like: Any) -> Any:
     """Stacked reset states [B] with ``obs`` replaced by zeros shaped like ``obs_like``
-    (step ignores its input's obs, so one reset program serves every obs mode)."""
-    states = [reset(k) for k in keys]
-    states = jax.tree.map(lambda *x: jnp.stack(x), *states)
+    (step ignores its input's obs, so one reset program serves every obs mode).
+    ``reset`` is ``jit(vmap(env.reset))``, called on chunks of ``RESET_CHUNK`` keys."""
     b = keys.shape[0]
+    n = -(-b // RESET_CHUNK) * RESET_CHUNK
+    padded = jnp.concatenate([keys, jnp.repeat(keys[:1], n - b, axis=0)])
+    parts = [reset(padded[i : i + RESET_CHUNK]) for i in range(0, n, RESET_CHUNK)]
+    states = jax.tree.map(lambda *x: jnp.concatenate(x)[:b], *parts)
     obs = jax.tree.map(lambda s: jnp.zeros((b, *s.shape), s.dtype), obs_like)
     return states.replace(obs=obs)
 
@@ -132,9 +140,9 @@ def main(argv: list[str]) -> None:
         "mujoco_version": mujoco.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "overrides": {k: v for k, v in overrides.items() if k != "task_bank_size"},
     }  # fmt: skip
-    reset = jax.jit(reset_env.reset)
+    reset = jax.jit(jax.vmap(reset_env.reset))
     key = jax.random.key(args.seed)
-    _, reset_compile_s = _timed(reset, key)
+    _, reset_compile_s = _timed(reset, jax.random.split(key, RESET_CHUNK))
     print(
         json.dumps(common | {"what": "reset", "compile_s": round(reset_compile_s, 2)}), flush=True
     )
