@@ -316,15 +316,17 @@ def test_tiny_run_reports_phases_and_the_eval_table(tmp_path):
         tiny_run.report(run, None, None)
     (run / "phases").mkdir(parents=True)
     (run / "config.json").write_text(json.dumps(config_lib.to_dict(config_lib.get_preset("tiny"))))
-    (run / "phases" / "demos.json").write_text(json.dumps({"episodes": 32, "seconds": 490.1}))
+    demos = {"episodes": 32, "seconds": 490.1, "compile:compile_s": 61.5,
+             "compile:lower_s": 20.2, "compile:programs": 3, "compile:cache_hits": 1}  # fmt: skip
+    (run / "phases" / "demos.json").write_text(json.dumps(demos))
     with pytest.raises(SystemExit, match="has not finished its eval phase"):
         tiny_run.report(run, None, None)
     (run / "phases" / "eval.json").write_text(json.dumps({"policy": 0.25, "seconds": 7.0}))
     with open(run / "eval.csv", "w", newline="") as f:
         csv.writer(f).writerows([["policy", "success %"], ["policy", "25.0 [10.2, 49.5]"]])
     md = tiny_run.report(run, 1500.0, 4.5)
-    assert "| demos | 490.1 | episodes 32 |" in md
-    assert "| eval | 7.0 | policy 0.25 |" in md
+    assert "| demos | 490.1 | 61.5 (3, 1) | 20.2 | episodes 32 |" in md
+    assert "| eval | 7.0 | - | - | policy 0.25 |" in md
     assert "| policy | 25.0 [10.2, 49.5] |" in md
     assert "train command wall: 25.0 min, peak memory 4.5 GB" in md
     assert md.index("| demos |") < md.index("| eval |")
@@ -363,3 +365,16 @@ def test_provenance_names_the_shipped_commit_over_a_stale_git(monkeypatch):
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", provenance.commit())
     monkeypatch.setenv("SVM_JAX_COMMIT", "ab" * 20)
     assert provenance.commit().startswith("ab" * 20 + " (SVM_JAX_COMMIT")
+
+
+def test_physics_cost_counts_fewer_pairs_when_only_the_hand_collides():
+    import dataclasses
+
+    from svm_jax.config import EnvConfig
+
+    physics_cost = _script("physics_cost")
+    hand = physics_cost.pair_counts(EnvConfig(), "seen")
+    arm = physics_cost.pair_counts(dataclasses.replace(EnvConfig(), collide="arm"), "seen")
+    assert hand["candidate pairs"] < arm["candidate pairs"]
+    assert hand["pairs collided"] <= hand["candidate pairs"]
+    assert hand["contact slots"] == EnvConfig().max_contact_points
