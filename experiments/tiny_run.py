@@ -53,12 +53,16 @@ def report(run: Path, wall_s: float | None, peak_gb: float | None, note: str = "
         md.append(f"- train command wall: {wall_s / 60:.1f} min"
                   + (f", peak memory {peak_gb:.1f} GB" if peak_gb else "")
                   + (f" ({note})" if note else ""))  # fmt: skip
-    md += ["", "| phase | seconds | summary |", "|---|---|---|"]
+    md += ["", "| phase | seconds | compile s (programs, cache hits) | trace + lower s | summary |",
+           "|---|---|---|---|---|"]  # fmt: skip
     for p, s in phases.items():
-        rest = {k: v for k, v in s.items() if k != "seconds"}
+        rest = {k: v for k, v in s.items() if k != "seconds" and not k.startswith("compile:")}
         short = ", ".join(f"{k} {round(v, 4) if isinstance(v, float) else v}"
                           for k, v in rest.items() if not isinstance(v, (dict, list)))  # fmt: skip
-        md.append(f"| {p} | {s.get('seconds', '-')} | {short or '-'} |")
+        comp = (f"{s['compile:compile_s']} ({s['compile:programs']}, {s['compile:cache_hits']})"
+                if "compile:compile_s" in s else "-")  # fmt: skip
+        md.append(f"| {p} | {s.get('seconds', '-')} | {comp} | {s.get('compile:lower_s', '-')} "
+                  f"| {short or '-'} |")  # fmt: skip
     cols = list(rows[0])
     md += ["", "Final evaluation (eval phase, seen split):", "",
            "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip

@@ -27,7 +27,9 @@ A run directory holds:
   dagger/round_<i>/   DAgger round i's relabelled episodes (same format; ``phase_dagger``)
   text/               tokenizer, phi (CLIP-style, HF format), the instruction encoder
   ckpt/<phase>/       orbax checkpoints: latest/ and best/
-  phases/<phase>.json the one-line summary of a finished phase
+  phases/<phase>.json the one-line summary of a finished phase, with its wall seconds
+                      and compile figures (compile:compile_s, compile:lower_s,
+                      compile:programs, compile:cache_hits; ``svm_jax.compile_stats``)
   eval.md, eval.csv   the evaluation table (seen split: policy, expert, random)
   curves.png          learning curves; episodes.gif: evaluation episodes from the camera
 """
@@ -56,8 +58,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
+from svm_jax import compile_stats, sharding  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
-from svm_jax import sharding  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.runs import TrainingError, load_policy, load_summarizer, load_text  # noqa: E402
 
@@ -115,6 +117,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--phases", default=",".join(PHASES), help="comma-separated phases to run")
     ap.add_argument("--demos", default="", help="use this demonstration directory (copied in)")
     ap.add_argument("--seed", type=int, default=None, help="config seed")
+    ap.add_argument(
+        "--compile-cache", default=None, metavar="DIR|off",
+        help="JAX's persistent compilation cache: a later run loads the programs it "
+        f"compiled (default $SVM_JAX_COMPILE_CACHE, else {compile_stats.DEFAULT_CACHE})",
+    )  # fmt: skip
     docs = field_docs()
     base = Config()
     g = ap.add_argument_group("config fields (--section.field VALUE)")
@@ -649,10 +656,15 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(phases) - set(PHASES))
     if unknown:
         raise SystemExit(f"unknown phase(s) {unknown}; known: {list(PHASES)}")
+    cache = compile_stats.cache_dir(args.compile_cache)
+    if cache is not None:
+        compile_stats.enable_cache(cache)
+    compile_stats.install()
     run = Run(root, cfg)
     print(f"run {root} (preset {cfg.name}, decoder {cfg.model.decoder}, backend "
           f"{jax.default_backend()}, process {jax.process_index()}/{jax.process_count()}, "
-          f"mesh {cfg.mesh.data}x{cfg.mesh.fsdp})", flush=True)  # fmt: skip
+          f"mesh {cfg.mesh.data}x{cfg.mesh.fsdp}, compile cache {cache or 'off'})",
+          flush=True)  # fmt: skip
     text = None
     t0 = time.time()
     try:
@@ -674,13 +686,15 @@ def main(argv: list[str] | None = None) -> None:
             if phase in HOST_PHASES and not run.main:
                 sharding.barrier(f"phase {phase}")  # process 0 writes its outputs
                 continue
-            if phase == "demos":
-                summary = phase_demos(run, args.demos)
-            elif phase == "text":
-                summary = phase_text(run)
-            else:
-                summary = globals()[f"phase_{phase}"](run, text)
-            run.finish(phase, summary | {"seconds": round(time.time() - p0, 1)})
+            with compile_stats.Clock() as clock:
+                if phase == "demos":
+                    summary = phase_demos(run, args.demos)
+                elif phase == "text":
+                    summary = phase_text(run)
+                else:
+                    summary = globals()[f"phase_{phase}"](run, text)
+            compiled = {f"compile:{k}": v for k, v in clock.result().items()}
+            run.finish(phase, summary | {"seconds": round(time.time() - p0, 1)} | compiled)
             if phase in HOST_PHASES:
                 sharding.barrier(f"phase {phase}")
     except TrainingError as e:
