@@ -8,9 +8,13 @@ session here and shared by the test modules.
 
 from __future__ import annotations
 
+import os
+
 from svm_jax.xla_flags import set_mjx_cpu_flags
 
 set_mjx_cpu_flags()  # jaxlib < 0.11 only: 0.11 rejects the flag
+# the train command's persistent compilation cache stays out of the user's cache dir
+os.environ.setdefault("SVM_JAX_COMPILE_CACHE", "off")
 
 import pytest  # noqa: E402
 
