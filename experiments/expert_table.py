@@ -1,7 +1,7 @@
 """The scripted expert's success per task family, on seen atomic tasks and long-horizon chains.
 
     python experiments/expert_table.py [--seen 256] [--long 64] [--batch 32]
-        [--controls integrator] [--hand-step 0.02] [--seed 1] [--preset tiny] [--set FIELD=VALUE ...]
+        [--controls integrator] [--hand-step 0.02] [--seed 1] [--preset tiny] [--set env.FIELD=V ...]
 
 Each split's episodes are drawn from the "train" task bank of seed ``--seed`` (the
 demonstrations' bank) and rolled out in batched MJX worlds with state observations.
@@ -116,8 +116,8 @@ def main() -> None:
         help="EnvConfig.hand_step: metres per unit action under the hand controller",
     )
     ap.add_argument(
-        "--set", nargs="*", default=[], metavar="FIELD=VALUE",
-        help="EnvConfig overrides, e.g. --set collide=arm substeps=5 physics_dt=0.01",
+        "--set", nargs="*", default=[], metavar="env.FIELD=V",
+        help="EnvConfig overrides, e.g. --set env.collide=arm env.substeps=5",
     )  # fmt: skip
     ap.add_argument("--out", default="", help="stem (default experiments/results/expert_<preset>)")
     args = ap.parse_args()

@@ -544,13 +544,14 @@ def parse_value(path: str, text: str) -> Any:
 
 
 def env_overrides(items: list[str]) -> dict[str, Any]:
-    """EnvConfig fields from ``FIELD=VALUE`` strings (a script's ``--set``), parsed by type."""
+    """EnvConfig fields from ``env.FIELD=VALUE`` strings (a script's ``--set``, the
+    syntax of ``apply_overrides`` restricted to the env section), parsed by type."""
     out = {}
     for item in items:
-        name, sep, text = item.partition("=")
-        if not sep:
-            raise ConfigError(f"{item!r}: expected FIELD=VALUE (an EnvConfig field)")
-        out[name] = parse_value(f"env.{name}", text)
+        path, sep, text = item.partition("=")
+        if not sep or not path.startswith("env."):
+            raise ConfigError(f"{item!r}: expected env.FIELD=VALUE (an EnvConfig field)")
+        out[path.removeprefix("env.")] = parse_value(path, text)
     return out
 
 

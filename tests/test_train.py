@@ -43,11 +43,21 @@ def test_overrides_are_typed_and_bad_ones_name_the_field():
         "model.vit_patch=5": "model.vit_patch",
         "cotrl.beam_samples=1": "cotrl.beam_samples",
         "env.families=stack,fly": "env.families",
+        "env.collide=links": "env.collide",
         "model": "model",
     }
     for item, field in bad.items():
         with pytest.raises(config_lib.ConfigError, match=field.replace(".", r"\.")):
             config_lib.apply_overrides(config_lib.get_preset("tiny"), [item])
+
+
+def test_env_overrides_of_scripts_are_typed_and_name_the_field():
+    got = config_lib.env_overrides(["env.collide=arm", "env.substeps=5", "env.physics_dt=0.01"])
+    assert got == {"collide": "arm", "substeps": 5, "physics_dt": 0.01}
+    for item, field in {"env.substeps=five": "env.substeps", "substeps=5": "substeps=5",
+                        "env.substepz=5": "substepz", "model.decoder=mamba": "model"}.items():  # fmt: skip
+        with pytest.raises(config_lib.ConfigError, match=field):
+            config_lib.env_overrides([item])
 
 
 def test_cli_help_documents_fields_and_rejects_a_malformed_value(capsys):

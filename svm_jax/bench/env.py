@@ -113,8 +113,8 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--set", nargs="*", default=[], metavar="FIELD=VALUE",
-        help="EnvConfig overrides, e.g. --set collide=arm substeps=5 physics_dt=0.01",
+        "--set", nargs="*", default=[], metavar="env.FIELD=V",
+        help="EnvConfig overrides, e.g. --set env.collide=arm env.substeps=5",
     )  # fmt: skip
     args = parser.parse_args(argv)
     batches = [int(b) for b in args.batch.split(",")]
