@@ -400,11 +400,16 @@ def counts(names: list[str]) -> str:
 
 def failures(ep: dict, specs: list) -> tuple[str, str]:
     """(by family, by mode) of the failed episodes of ep (success, index into the bank
-    whose ``specs`` they drew, the expert's mode at the last step): ``counts`` strings."""
+    whose ``specs`` they drew, the expert's mode at the last step): "push 3/4, inside 1/2"
+    (failed / episodes of the family, most failures first) and a ``counts`` string."""
     fail = np.asarray(ep["success"]) <= 0
-    fams = [demos.family_of(specs[int(i)]) for i in np.asarray(ep["index"])[fail]]
+    every = [demos.family_of(specs[int(i)]) for i in np.asarray(ep["index"])]
+    total = collections.Counter(every)
+    failed = sorted(collections.Counter(f for f, x in zip(every, fail, strict=True) if x).items(),
+                    key=lambda kv: (-kv[1], kv[0]))  # fmt: skip
+    fams = ", ".join(f"{k} {v}/{total[k]}" for k, v in failed) or "-"
     modes = [expert_lib.MODES[int(m)] for m in np.asarray(ep["mode"])[fail]]
-    return counts(fams), counts(modes)
+    return fams, counts(modes)
 
 
 def pct(r: tuple[float, float, float]) -> list[float]:
@@ -496,7 +501,7 @@ def header_lines(args, data: dict, steps: int, held: int) -> list[str]:
         '"eval" bank (no training layout) for every row, mean actions; replay: the row\'s '
         f"first min(N, {args.eval_episodes}) training episodes from their initial states on "
         "the train bank; of expert: seen success over the expert's on the same layouts",
-        "- failures (of the seen episodes): count per task family, and per expert mode at the "
+        "- failures (of the seen episodes): failed / episodes per task family, and count per expert mode at the "
         "episode's last step (`Expert.mode`)",
         "",
     ]

@@ -261,7 +261,7 @@ def test_bc_state_dagger_chunk_labels_are_the_windowed_expert_labels():
     assert len(x) == len(x1) == 6 + 3 + 1
 
 
-def test_bc_state_failure_summary_counts_families_and_modes():
+def test_bc_state_failure_summary_gives_family_rates_and_mode_counts():
     from types import SimpleNamespace
 
     from svm_jax.env import expert as expert_lib
@@ -276,7 +276,7 @@ def test_bc_state_failure_summary_counts_families_and_modes():
           "mode": np.array([modes["push: low"], modes["push: approach"], modes["idle"],
                             modes["holding"], modes["approach"], modes["push: low"], 0])}  # fmt: skip
     fam, mode = bc.failures(ep, specs)
-    assert fam == "push 3, inside 1, long_horizon 1"  # most frequent first, ties by name
+    assert fam == "push 3/3, inside 1/2, long_horizon 1/1"  # most failures first, ties by name
     assert mode == "push: low 2, approach 1, holding 1, push: approach 1"
     assert bc.failures({k: v[[2, 6]] for k, v in ep.items()}, specs) == ("-", "-")
 
