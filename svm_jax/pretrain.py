@@ -27,10 +27,9 @@ from jax.sharding import Mesh
 
 from svm_jax import sharding
 from svm_jax.config import Config
-from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
 from svm_jax.models.fusion import Gates
 from svm_jax.models.normalize import decay_mask
-from svm_jax.models.policy import gaussian_log_prob
+from svm_jax.models.policy import POLICY_OBS, PolicyObs, gaussian_log_prob
 
 
 class BCBatch(NamedTuple):

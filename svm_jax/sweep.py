@@ -26,10 +26,10 @@ from flax import nnx
 
 from svm_jax import agent, pretrain
 from svm_jax.config import Config
-from svm_jax.cotrl.beam import POLICY_OBS, PolicyObs
 from svm_jax.env import rollout
 from svm_jax.models import build, normalize
 from svm_jax.models.fusion import Gates
+from svm_jax.models.policy import POLICY_OBS, PolicyObs
 
 
 class DemoArrays(NamedTuple):

@@ -31,8 +31,8 @@ from flax import nnx  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax import pretrain, sharding  # noqa: E402
 from svm_jax.checkpoint import PhaseCheckpoints  # noqa: E402
-from svm_jax.cotrl.beam import PolicyObs  # noqa: E402
 from svm_jax.models import build  # noqa: E402
+from svm_jax.models.policy import PolicyObs  # noqa: E402
 from svm_jax.models.testing import fast_rngs, random_obs, random_text  # noqa: E402
 
 SMALL = [

@@ -11,7 +11,8 @@ from flax import nnx
 
 from svm_jax.config import get_preset, replace
 from svm_jax.models import Gates, build, entropy, gaussian_log_prob
-from svm_jax.models.testing import FakeObs, fast_rngs, normal, random_obs, random_text
+from svm_jax.models.policy import PolicyObs
+from svm_jax.models.testing import fast_rngs, normal, random_obs, random_text
 
 # The tiny preset, slimmed (1 ViT block, 1 basic block per ResNet stage) to keep
 # XLA:CPU compile times of the whole set within budget; every code path is kept.
@@ -187,7 +188,7 @@ def test_gradients_are_finite_and_encode_sequence_matches_encode():
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
     assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0
     assert x.shape == (B, T, CFG.model.d_model)
-    step2 = FakeObs(*(a[:, 2] for a in obs))
+    step2 = PolicyObs(*(a[:, 2] for a in obs))
     x2 = _encode_fn()(state, step2, tokens, mask, gates, prev[:, 2])
     np.testing.assert_allclose(x[:, 2], x2, rtol=1e-4, atol=1e-5)
 

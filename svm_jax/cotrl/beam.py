@@ -31,25 +31,13 @@ import jax.numpy as jnp
 from flax import nnx
 
 from svm_jax.models.fusion import Gates
-from svm_jax.models.policy import entropy, gaussian_log_prob
-
-POLICY_OBS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
-
-
-class PolicyObs(NamedTuple):
-    """The observation fields the policy reads (leading axes as used)."""
-
-    rgb: jax.Array
-    depth: jax.Array
-    boxes: jax.Array
-    box_mask: jax.Array
-    poses: jax.Array
-    proprio: jax.Array
-
-
-def policy_obs(obs: Any) -> PolicyObs:
-    """The policy's fields of any Obs-like object (the env's Obs carries tokens too)."""
-    return PolicyObs(*(getattr(obs, f) for f in POLICY_OBS))
+from svm_jax.models.policy import (  # noqa: F401 (POLICY_OBS: re-exported)
+    POLICY_OBS,
+    PolicyObs,
+    entropy,
+    gaussian_log_prob,
+    policy_obs,
+)
 
 
 class BeamOut(NamedTuple):

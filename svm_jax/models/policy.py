@@ -39,7 +39,25 @@ from svm_jax.models.vit import ViT, grid_tokens
 COMPONENTS = ("norm", "vit", "resnet", "geometry", "fusion", "decoder", "heads")
 """Top-level submodules of Policy, in data-flow order (used by bench.params)."""
 
-_OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
+POLICY_OBS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
+"""The observation fields the policy reads: the env's ``tabletop.Obs`` without the
+instruction tokens, which reach the policy encoded (``text_tokens``)."""
+
+
+class PolicyObs(NamedTuple):
+    """What the policy observes (leading axes as used: [B], [B, T], [K, T], ...)."""
+
+    rgb: jax.Array  # [..., H, W, 3] in [0, 1]
+    depth: jax.Array  # [..., H, W, 1] metres
+    boxes: jax.Array  # [..., K, 4] normalised (x_min, y_min, x_max, y_max)
+    box_mask: jax.Array  # [..., K]
+    poses: jax.Array  # [..., K, K, 4]
+    proprio: jax.Array  # [..., PROPRIO_DIM]
+
+
+def policy_obs(obs: Any) -> PolicyObs:
+    """The policy's fields of any Obs-like object (the env's Obs carries tokens too)."""
+    return obs if isinstance(obs, PolicyObs) else PolicyObs(*(getattr(obs, f) for f in POLICY_OBS))
 
 
 class PolicyOut(NamedTuple):
@@ -185,7 +203,7 @@ class Policy(nnx.Module):
         """H [B, M, d] with M = 2N + K + K^2, its mask bool [B, M], token kinds [M]
         (``fusion.TOKEN_KINDS``), and the projected text [B, L, d]. ``obs`` in the
         env's units."""
-        return self._fused_tokens(self.norm.obs(_as_obs(obs)), text_tokens, text_mask, gates)
+        return self._fused_tokens(self.norm.obs(policy_obs(obs)), text_tokens, text_mask, gates)
 
     def _fused_tokens(self, obs, text_tokens, text_mask, gates):
         v_rgb = self.vit(obs.rgb)
@@ -217,7 +235,7 @@ class Policy(nnx.Module):
         gates: Gates of [] or [B] arrays; prev_action: [B, 7] (None = zeros).
         Returns x_t: [B, d].
         """
-        obs = self.norm.obs(_as_obs(obs))
+        obs = self.norm.obs(policy_obs(obs))
         h, mask, kinds, text = self._fused_tokens(obs, text_tokens, text_mask, gates)
         if prev_action is None or not self.use_prev_action:  # off: the layer sees zeros
             prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
@@ -242,7 +260,7 @@ class Policy(nnx.Module):
         b, t = obs.proprio.shape[:2]
         flat = lambda a: a.reshape(b * t, *a.shape[2:])
         rep = lambda a: jnp.repeat(a, t, axis=0)
-        obs_flat = _Obs(**{f: flat(getattr(obs, f)) for f in _OBS_FIELDS})
+        obs_flat = PolicyObs(*(flat(getattr(obs, f)) for f in POLICY_OBS))
         gates_flat = Gates(*(rep(jnp.broadcast_to(g, (b,))) for g in gates))
         prev = None if prev_action is None else flat(prev_action)
         x = self.encode(obs_flat, rep(text_tokens), rep(text_mask), gates_flat, prev)
@@ -266,20 +284,6 @@ class Policy(nnx.Module):
         fresh = self.init_carry(done.shape[0])
         pick = lambda f, c: jnp.where(done.reshape(-1, *([1] * (c.ndim - 1))), f, c)
         return jax.tree.map(pick, fresh, carry)
-
-
-class _Obs(NamedTuple):
-    rgb: jax.Array
-    depth: jax.Array
-    boxes: jax.Array
-    box_mask: jax.Array
-    poses: jax.Array
-    proprio: jax.Array
-
-
-def _as_obs(obs: Any) -> _Obs:
-    """The six fields the policy reads, as one NamedTuple type (any Obs-like input)."""
-    return _Obs(**{f: getattr(obs, f) for f in _OBS_FIELDS})
 
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Policy:

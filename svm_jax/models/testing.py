@@ -8,25 +8,13 @@ training may use any key.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
 from svm_jax.config import PROPRIO_DIM, Config
-
-
-class FakeObs(NamedTuple):
-    """Same field names as the env's Obs."""
-
-    rgb: jax.Array  # [B, (T,) H, W, 3]
-    depth: jax.Array  # [B, (T,) H, W, 1]
-    boxes: jax.Array  # [B, (T,) K, 4]
-    box_mask: jax.Array  # [B, (T,) K]
-    poses: jax.Array  # [B, (T,) K, K, 4]
-    proprio: jax.Array  # [B, (T,) P]
+from svm_jax.models.policy import PolicyObs
 
 
 def fast_rngs(seed: int = 0) -> nnx.Rngs:
@@ -34,7 +22,7 @@ def fast_rngs(seed: int = 0) -> nnx.Rngs:
     return nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg"))
 
 
-def random_obs(seed: int, cfg: Config, lead: tuple[int, ...], n_present: int = -1) -> FakeObs:
+def random_obs(seed: int, cfg: Config, lead: tuple[int, ...], n_present: int = -1) -> PolicyObs:
     """Random observation with leading dims ``lead`` (e.g. (B,) or (B, T)), from NumPy.
 
     n_present: objects marked present (the first n slots); -1 = all K.
@@ -46,7 +34,7 @@ def random_obs(seed: int, cfg: Config, lead: tuple[int, ...], n_present: int = -
     n = k if n_present < 0 else n_present
     box_mask = np.broadcast_to((np.arange(k) < n).astype(np.float32), (*lead, k))
     f = lambda a: jnp.asarray(a, jnp.float32)
-    return FakeObs(
+    return PolicyObs(
         rgb=f(rng.uniform(size=(*lead, h, h, 3))),
         depth=f(0.5 + 1.5 * rng.uniform(size=(*lead, h, h, 1))),
         boxes=f(boxes),
