@@ -101,6 +101,24 @@ def cache_dir(setting: str | None = None) -> Path | None:
     return Path(setting).expanduser()
 
 
+def add_flag(ap) -> None:
+    """The ``--compile-cache DIR|off`` flag of the train and evaluate commands."""
+    ap.add_argument(
+        "--compile-cache", default=None, metavar="DIR|off",
+        help="JAX's persistent compilation cache: a later run loads the programs it "
+        f"compiled (default $SVM_JAX_COMPILE_CACHE, else {DEFAULT_CACHE})",
+    )  # fmt: skip
+
+
+def setup(setting: str | None) -> Path | None:
+    """Enable the cache of a ``--compile-cache`` value and the clock; the directory used."""
+    path = cache_dir(setting)
+    if path is not None:
+        enable_cache(path)
+    install()
+    return path
+
+
 def enable_cache(path: Path, min_compile_s: float = 1.0) -> None:
     """Persist every program that took at least ``min_compile_s`` to compile to ``path``."""
     import jax

@@ -43,6 +43,7 @@ set_mjx_cpu_flags()  # before jax is imported
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from svm_jax import compile_stats  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.report import fmt, fmt_rate  # noqa: E402
@@ -313,7 +314,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tables", default="1,3,4,5", help="which tables (comma-separated)")
     ap.add_argument("--which", default="latest", choices=["latest", "best"], help="checkpoint")
     ap.add_argument("--instructions", default="", help="JSON-lines file of hand-written tasks")
+    compile_stats.add_flag(ap)
     args = ap.parse_args(argv)
+    cache = compile_stats.setup(args.compile_cache)
+    print(f"evaluate {args.run} (compile cache {cache or 'off'})", flush=True)
     root = Path(args.run)
     try:
         f = root / "config.json"
@@ -343,14 +347,20 @@ def main(argv: list[str] | None = None) -> None:
               "4": ("Table 4: robustness (success %)", lambda: table4(ev)),
               "5": ("Table 5: canonical vs paraphrased instructions", lambda: table5(ev)),
               "3": ("Table 3: decoder runtime per step and memory", lambda: table3(cfg))}  # fmt: skip
+    timings = {}
     for t in args.tables.split(","):
         if t not in tables:
             raise SystemExit(f"evaluate: unknown table {t!r}; known: {sorted(tables)}")
         title, fn = tables[t]
-        text_md = write_table(out / f"table{t}", title, fn())
+        t1 = time.time()
+        with compile_stats.Clock() as clock:
+            text_md = write_table(out / f"table{t}", title, fn())
+        timings[f"table{t}"] = {"seconds": round(time.time() - t1, 1)} | clock.result()
         print(text_md, flush=True)
+        print(f"[table {t}] " + json.dumps(timings[f"table{t}"]), flush=True)
         md.append(text_md)
     (out / "tables.md").write_text("\n".join(md))
+    (out / "timings.json").write_text(json.dumps(timings, indent=1) + "\n")
     print(f"wrote {out}/tables.md in {time.time() - t0:.0f}s")
 
 

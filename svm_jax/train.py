@@ -117,11 +117,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--phases", default=",".join(PHASES), help="comma-separated phases to run")
     ap.add_argument("--demos", default="", help="use this demonstration directory (copied in)")
     ap.add_argument("--seed", type=int, default=None, help="config seed")
-    ap.add_argument(
-        "--compile-cache", default=None, metavar="DIR|off",
-        help="JAX's persistent compilation cache: a later run loads the programs it "
-        f"compiled (default $SVM_JAX_COMPILE_CACHE, else {compile_stats.DEFAULT_CACHE})",
-    )  # fmt: skip
+    compile_stats.add_flag(ap)
     docs = field_docs()
     base = Config()
     g = ap.add_argument_group("config fields (--section.field VALUE)")
@@ -656,10 +652,7 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(phases) - set(PHASES))
     if unknown:
         raise SystemExit(f"unknown phase(s) {unknown}; known: {list(PHASES)}")
-    cache = compile_stats.cache_dir(args.compile_cache)
-    if cache is not None:
-        compile_stats.enable_cache(cache)
-    compile_stats.install()
+    cache = compile_stats.setup(args.compile_cache)
     run = Run(root, cfg)
     print(f"run {root} (preset {cfg.name}, decoder {cfg.model.decoder}, backend "
           f"{jax.default_backend()}, process {jax.process_index()}/{jax.process_count()}, "

@@ -175,6 +175,9 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
         cells = [v for x in rows for k, v in x.items() if k.endswith("success %")]
         assert len(cells) == 3 * conditions
         assert all(re.fullmatch(r"\d+\.\d \[\d+\.\d, \d+\.\d\]", c) for c in cells), cells
+    timings = json.loads((run / "eval" / "timings.json").read_text())
+    assert set(timings) == {"table1", "table3", "table4", "table5"}
+    assert timings["table1"]["programs"] >= 1 and timings["table1"]["compile_s"] > 0
     t3 = list(csv.DictReader(open(run / "eval" / "table3.csv")))
     assert {x["decoder"].split()[0] for x in t3} == {"mamba", "transformer"}
     assert all(float(x["ms per step"]) > 0 for x in t3)
