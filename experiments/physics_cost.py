@@ -39,10 +39,15 @@ def pair_counts(cfg, split: str) -> dict[str, int]:
     m = scene.build_model(cfg, split)
     groups = collision_driver._geom_groups(m)
     cap = cfg.max_geom_pairs
+
+    def collided(key, pairs) -> int:  # MJX's rule: planes (no broad phase) are never capped
+        uncapped = cap < 0 or set(key.types) & collision_driver._GEOM_NO_BROADPHASE
+        return len(pairs) if uncapped else min(len(pairs), cap)
+
     return {
         "candidate pairs": sum(len(v) for v in groups.values()),
         "groups": len(groups),
-        "pairs collided": sum(min(len(v), cap) if cap > -1 else len(v) for v in groups.values()),
+        "pairs collided": sum(collided(k, v) for k, v in groups.items()),
         "contact slots": len(collision_driver.make_condim(m)),
     }
 

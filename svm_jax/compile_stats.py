@@ -3,7 +3,7 @@
 ``Clock`` adds up what JAX reports while it is open: ``compile_s`` (XLA's backend
 compile, or the load of a persistent-cache entry), ``lower_s`` (tracing to a jaxpr and
 lowering to StableHLO, which the persistent cache cannot skip), ``programs`` (backend
-compiles) and ``cache_hits``. ``python -m svm_jax.train`` writes them into each
+builds: compiled, or loaded from the cache) and ``cache_hits``. ``python -m svm_jax.train`` writes them into each
 ``phases/<phase>.json``.
 
 ``enable_cache(path)`` turns on JAX's persistent compilation cache: a second process

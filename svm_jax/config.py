@@ -577,12 +577,15 @@ def apply_overrides(cfg: Config, overrides: list[str]) -> Config:
     return cfg
 
 
+COLLIDE = ("hand", "arm")
+"""Values of ``EnvConfig.collide`` (``env.scene`` builds each)."""
+
 _CHOICES = {
     "env.distractors": ("none", "medium", "high"),
     "env.paraphrase": ("canonical", "train", "heldout"),
     "env.obs_mode": ("full", "state"),
     "env.control": ("hand", "integrator"),
-    "env.collide": ("hand", "arm"),
+    "env.collide": COLLIDE,
     "text.encoder": ("minilm", "t5", "clip"),
     "text.feed_forward": ("relu", "gated-gelu"),
     "model.decoder": ("mamba", "transformer"),

@@ -26,7 +26,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from svm_jax.config import EnvConfig
+from svm_jax.config import COLLIDE, EnvConfig
 
 TABLE_Z = 0.0
 """Height of the table top; the robot base stands on it at the origin."""
@@ -144,7 +144,6 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
 
 HAND_BODY = "panda0_link7"
 """The link that carries the hand: its capsules collide under ``collide="hand"``."""
-COLLIDE = ("hand", "arm")
 
 
 def _panda_from_gym(render_meshes: bool, collide: str = "hand") -> mujoco.MjSpec:
