@@ -1,0 +1,169 @@
+"""Does a trained run's policy fit its demonstrations, and does it act on them?
+
+    python experiments/vla_fit.py --run runs/tiny [--episodes 16] [--phase pretrain]
+        [--out experiments/results/vla_fit_tiny.md]
+
+Reads a run directory of ``python -m svm_jax.train`` (its config, demonstrations,
+frozen text side and a policy checkpoint) and measures, on the run's own successful
+demonstrations:
+
+- teacher-forced action MSE per 32-step slice of the episode, two ways: the decoder
+  run over the whole episode from t = 0 (the state closed-loop control builds), and
+  over 32-step windows each starting from an empty state (what ``train.bc_window`` =
+  32 trains on). A gap between the two is a train / control mismatch of the decoder's
+  state, not a generalisation failure;
+- R^2 of the predicted translation and gripper against the expert's, over the first
+  four steps (where the expert heads for the object: the action is a function of
+  where the object is) and over the whole episode;
+- closed-loop replay: the policy from the first ``--episodes`` demonstrations' own
+  initial states (the "train" bank, the demonstrations' keys), success [Wilson 95 %]
+  next to the expert's on the same layouts.
+
+Writes one markdown file with a generated provenance header.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import provenance  # noqa: E402
+
+from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from flax import nnx  # noqa: E402
+
+from svm_jax import agent  # noqa: E402
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.data import demos  # noqa: E402
+from svm_jax.env import tabletop  # noqa: E402
+from svm_jax.models.fusion import Gates  # noqa: E402
+from svm_jax.models.policy import POLICY_OBS, PolicyObs  # noqa: E402
+from svm_jax.report import fmt_rate  # noqa: E402
+from svm_jax.runs import load_policy, load_text  # noqa: E402
+
+SLICE = 32
+
+
+def teacher_forced(g, params, data, table, rows, window: int) -> np.ndarray:
+    """Predicted mean actions [len(rows), T, 7], the decoder over windows of ``window``
+    steps from an empty state (0 = the whole episode)."""
+    policy = nnx.merge(g, params)
+    t_all = data["valid"].shape[1]
+    w = window or t_all
+
+    @jax.jit
+    def pred(obs, tok, mask):
+        return policy.forward_sequence(policy.encode_sequence(obs, tok, mask, Gates.make())).mean
+
+    out = np.zeros((len(rows), t_all, 7), np.float32)
+    for s in range(0, t_all, w):
+        sl = slice(s, min(s + w, t_all))
+        f = {k: data[k][rows, sl] for k in POLICY_OBS}
+        f["rgb"] = f["rgb"].astype(np.float32) / 255.0
+        f["depth"] = f["depth"].astype(np.float32)
+        n = sl.stop - sl.start
+        pad = lambda a, n=n: np.pad(a, [(0, 0), (0, w - n)] + [(0, 0)] * (a.ndim - 2))
+        obs = PolicyObs(*(jnp.asarray(pad(f[k]), jnp.float32) for k in POLICY_OBS))
+        out[:, sl] = np.asarray(pred(obs, table.tokens[rows], table.mask[rows]))[:, :n]
+    return out
+
+
+def by_slice(err: np.ndarray, valid: np.ndarray) -> list[float]:
+    """Mean of err [N, T] over the valid steps of each SLICE-step slice."""
+    t_all = err.shape[1]
+    res = []
+    for s in range(0, t_all, SLICE):
+        v = valid[:, s : s + SLICE]
+        res.append(float((err[:, s : s + SLICE] * v).sum() / max(v.sum(), 1)))
+    return res
+
+
+def r2(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Coefficient of determination per action component over the steps where mask is 1."""
+    p, y = pred[mask > 0], target[mask > 0]
+    return 1 - ((p - y) ** 2).sum(0) / np.maximum(((y - y.mean(0)) ** 2).sum(0), 1e-12)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--episodes", type=int, default=16, help="demonstrations replayed")
+    ap.add_argument("--phase", default="", help="checkpoint phase (default: the latest)")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+    root = Path(args.run)
+    cfg = config_lib.from_dict(json.loads((root / "config.json").read_text()))
+    text = load_text(root, cfg)
+    phases = (args.phase,) if args.phase else ("cotrl", "dagger", "pretrain")
+    g, params = load_policy(root, cfg, phases=phases)
+    data, meta = demos.load(root / "demos")
+    table = agent.instruction_table(text, meta["instructions"], cfg.text.max_len)
+    ok = np.flatnonzero(data["success"] > 0)
+    rows = ok[: args.episodes]
+    valid = data["valid"][rows]
+    acts = data["actions"][rows]
+    p_full = teacher_forced(g, params, data, table, rows, 0)
+    p_win = teacher_forced(g, params, data, table, rows, cfg.train.bc_window)
+    full = by_slice(((p_full - acts) ** 2).mean(-1), valid)
+    win = by_slice(((p_win - acts) ** 2).mean(-1), valid)
+    first = valid * (np.arange(valid.shape[1]) < 4)
+    r2_first, r2_all = r2(p_full, acts, first), r2(p_full, acts, valid)
+    print("full", full, "window", win, flush=True)
+
+    # closed-loop replay of the demonstrations' layouts: the demos phase's env and keys
+    t = cfg.train
+    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="train")
+    n = int(rows.max()) + 1
+    n = -(-n // t.demo_batch) * t.demo_batch
+    rtable = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    res = demos.generate(env, n, t.demo_batch, cfg.seed, cfg.env.episode_steps,
+                         record_obs=False, progress=False,
+                         actor=agent.policy_actor(g, params, rtable))  # fmt: skip
+    same = np.array_equal(res["bank_index"][:n], data["bank_index"][:n])
+    pol = res["success"][rows]
+    exp = data["success"][rows]
+
+    md = [provenance.header("Fit and replay of a trained run's policy", cfg.name)]
+    md.append(
+        f"- run: `{root}`; policy checkpoint: {phases[0] if args.phase else 'latest phase'}; "
+        f"{t.demo_episodes} demonstrations ({len(ok)} successful), {t.bc_steps} pretraining "
+        f"steps on windows of {t.bc_window or 'whole'} steps; families "
+        f"{cfg.env.families or 'all'}"
+    )
+    md.append(
+        f"- measured on the first {len(rows)} successful demonstrations; replay layouts "
+        f"{'equal' if same else 'DIFFER from'} the demonstrations' (bank indices)\n"
+    )
+    md.append("| steps | MSE, decoder from t = 0 | MSE, 32-step windows from an empty state |")
+    md.append("|---|---|---|")
+    for i, (a, b) in enumerate(zip(full, win, strict=True)):
+        md.append(f"| {i * SLICE}-{(i + 1) * SLICE - 1} | {a:.4f} | {b:.4f} |")
+    md.append("")
+    md.append("| R^2 of the teacher-forced mean (decoder from t = 0) | x | y | z | gripper |")
+    md.append("|---|---|---|---|---|")
+    for name, v in (("first 4 steps", r2_first), ("all valid steps", r2_all)):
+        md.append(f"| {name} | " + " | ".join(f"{v[i]:.2f}" for i in (0, 1, 2, 6)) + " |")
+    md.append("")
+    md.append("| replay of the same layouts | episodes | success % [95 %] |")
+    md.append("|---|---|---|")
+    md.append(f"| expert (the demonstrations) | {len(rows)} | {fmt_rate(exp)} |")
+    md.append(f"| policy, closed loop | {len(rows)} | {fmt_rate(pol)} |")
+    text_md = "\n".join(md) + "\n"
+    print(text_md)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text_md)
+
+
+if __name__ == "__main__":
+    main()
