@@ -23,7 +23,10 @@
 #      whole episodes, no CoT-RL, 64 seen evaluation episodes; CHUNK=16 (default) or 1 for
 #      model.action_chunk. The run directory (runs/gpu7-c$CHUNK, ignored) stays on the warm
 #      machine: a call cut off by the limit, repeated at once, resumes it; the second CHUNK
-#      reuses the first one's demonstrations. Its eval table and summaries go to $OUT
+#      reuses the first one's demonstrations. Its eval table and summaries go to $OUT.
+#      The instruction encoder is the T5-style one unless TEXT= is set: the wheel that ships
+#      all-MiniLM-L6-v2 (83 MB) does not fit a 64 MiB transfer to the device beside .whl
+#      and .assets; where it is installed, TEXT=" " runs the default encoder
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -85,7 +88,8 @@ if [ "$part" = 7 ]; then
   if [ -f $r/config.json ]; then args="--resume $r"; else
     args="--run $r --train.demo_episodes 256 --train.demo_batch 128 --train.bc_steps 3000 \
       --train.bc_batch 32 --train.bc_window 0 --train.ckpt_every 500 --train.log_every 100 \
-      --train.cotrl_steps 0 --train.eval_episodes 64 --train.eval_batch 64 --model.action_chunk $c"
+      --train.cotrl_steps 0 --train.eval_episodes 64 --train.eval_batch 64 --model.action_chunk $c \
+      ${TEXT:---text.encoder t5}"
     [ -n "$other" ] && args="$args --demos $(dirname $other)/demos"
   fi
   run 570 python3 -m svm_jax.train $args
