@@ -92,6 +92,9 @@ if [ "$part" = 7 ]; then
       ${TEXT:---text.encoder t5}"
     [ -n "$other" ] && args="$args --demos $(dirname $other)/demos"
   fi
-  run 570 python3 -m svm_jax.train $args
-  mkdir -p "$OUT/$r" && cp -r $r/phases $r/config.json $r/metrics.jsonl $r/eval.* "$OUT/$r/" 2>/dev/null
+  run ${LIMIT:-570} python3 -m svm_jax.train $args
+  mkdir -p "$OUT/$r" && cp $r/config.json $r/metrics.jsonl $r/eval.* "$OUT/$r/" 2>/dev/null
+  for f in $r/phases/*.json; do cp "$f" "$OUT/$r/phase_$(basename $f)"; done 2>/dev/null
+  [ -f $r/phases/eval.json ] && python3 experiments/tiny_run.py --run $r --out "$OUT/$r/tiny_run.md" \
+    --note "bash experiments/gpu_batch.sh 7, CHUNK=$c"
 fi
