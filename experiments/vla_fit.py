@@ -91,7 +91,9 @@ def by_slice(err: np.ndarray, valid: np.ndarray) -> list[float]:
 def r2(pred: np.ndarray, target: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Coefficient of determination per action component over the steps where mask is 1."""
     p, y = pred[mask > 0], target[mask > 0]
-    return 1 - ((p - y) ** 2).sum(0) / np.maximum(((y - y.mean(0)) ** 2).sum(0), 1e-12)
+    ss = ((y - y.mean(0)) ** 2).sum(0)
+    out = 1 - ((p - y) ** 2).sum(0) / np.maximum(ss, 1e-12)
+    return np.where(ss > 1e-6 * len(y), out, np.nan)  # a constant target has none
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -152,7 +154,8 @@ def main(argv: list[str] | None = None) -> None:
     md.append("| R^2 of the teacher-forced mean (decoder from t = 0) | x | y | z | gripper |")
     md.append("|---|---|---|---|---|")
     for name, v in (("first 4 steps", r2_first), ("all valid steps", r2_all)):
-        md.append(f"| {name} | " + " | ".join(f"{v[i]:.2f}" for i in (0, 1, 2, 6)) + " |")
+        cells = ("-" if np.isnan(v[i]) else f"{v[i]:.2f}" for i in (0, 1, 2, 6))
+        md.append(f"| {name} | " + " | ".join(cells) + " |")
     md.append("")
     md.append("| replay of the same layouts | episodes | success % [95 %] |")
     md.append("|---|---|---|")

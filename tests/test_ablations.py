@@ -43,6 +43,7 @@ def synthetic_demos(n: int = 4, t: int = 12, length: int = 8) -> sweep.DemoArray
         "boxes": np.concatenate([lo, lo + 0.2], -1).astype(np.float32),
         "box_mask": np.broadcast_to(np.arange(k) < 3, (n, t, k)).astype(np.float32),
         "poses": (0.3 * rng.normal(size=(n, t, k, k, 4))).astype(np.float32),
+        "hand_poses": (0.3 * rng.normal(size=(n, t, k, 4))).astype(np.float32),
         "proprio": rng.normal(size=(n, t, PROPRIO_DIM)).astype(np.float32),
         "actions": rng.uniform(-1, 1, (n, t, 7)).astype(np.float32),
         "valid": (np.arange(t)[None] < np.array([t, t - 2, t - 4, t])[:, None]).astype(np.float32),

@@ -207,6 +207,19 @@ def test_pairwise_poses_are_antisymmetric_and_zero_for_masked_pairs(world, obs, 
             assert abs(wrap(p[i, j, 3] - wrap(yaw[j] - yaw[i]))) < 1e-4, (i, j)
 
 
+def test_hand_poses_are_objects_relative_to_the_grip_site(world, obs, env):
+    """Against the C engine's grip site and body positions; the arm is at home, where the
+    hand's yaw is the reference 0, so the relative yaw is the object's laid-out yaw."""
+    m, d = world
+    o, on = obs
+    assert o.hand_poses.shape == (len(on), 4) and np.all(o.hand_poses[~on] == 0)
+    pos, ee = d.xpos[env.obj_body], d.site_xpos[env.site]
+    wrap = lambda t: np.arctan2(np.sin(t), np.cos(t))
+    for k in np.flatnonzero(on):
+        np.testing.assert_allclose(o.hand_poses[k, :3], pos[k] - ee, atol=1e-5)
+        assert abs(wrap(o.hand_poses[k, 3] - LAYOUT[k][2])) < 1e-3, k
+
+
 def test_depth_noise_has_stated_std(c_rays, obs):
     """depth = clean * (1 + 0.1 * N(0, 1)): on 576 pixels the relative deviation has
     std 0.1 +- 0.015 (about 5 standard errors) and mean 0 +- 0.02."""

@@ -82,17 +82,19 @@ def test_depth_gate_removes_depth(inputs):
 def test_geometry_gate_removes_boxes_and_poses(inputs):
     o2 = _other(inputs[0], 12)
     off = Gates.make(use_geometry=0.0)
-    changed = dict(boxes=o2.boxes, poses=o2.poses, box_mask=o2.box_mask)
+    changed = dict(boxes=o2.boxes, poses=o2.poses, hand_poses=o2.hand_poses, box_mask=o2.box_mask)
     np.testing.assert_array_equal(_encode(inputs, off), _encode(inputs, off, **changed))
     on = Gates.make()
     assert not np.allclose(_encode(inputs, on), _encode(inputs, on, boxes=o2.boxes))
     assert not np.allclose(_encode(inputs, on), _encode(inputs, on, poses=o2.poses))
+    assert not np.allclose(_encode(inputs, on), _encode(inputs, on, hand_poses=o2.hand_poses))
 
 
 def test_rgb_only_removes_depth_and_geometry(inputs):
     o2 = _other(inputs[0], 13)
     g = Gates.make(rgb_only=1.0)
-    changed = dict(depth=o2.depth, boxes=o2.boxes, poses=o2.poses, box_mask=o2.box_mask)
+    changed = dict(depth=o2.depth, boxes=o2.boxes, poses=o2.poses, hand_poses=o2.hand_poses,
+                   box_mask=o2.box_mask)  # fmt: skip
     np.testing.assert_array_equal(_encode(inputs, g), _encode(inputs, g, **changed))
     assert not np.allclose(_encode(inputs, g), _encode(inputs, g, rgb=o2.rgb))
 
@@ -105,8 +107,10 @@ def test_padded_objects_do_not_affect_output(inputs):
     boxes = jnp.where(pad, o2.boxes, obs.boxes)
     pair_pad = (pad[:, :, None] | pad[:, None, :]).reshape(B, k, k, 1)
     poses = jnp.where(pair_pad, o2.poses, obs.poses)
+    hand = jnp.where(pad, o2.hand_poses, obs.hand_poses)
     g = Gates.make()
-    np.testing.assert_array_equal(_encode(inputs, g), _encode(inputs, g, boxes=boxes, poses=poses))
+    changed = dict(boxes=boxes, poses=poses, hand_poses=hand)
+    np.testing.assert_array_equal(_encode(inputs, g), _encode(inputs, g, **changed))
 
 
 def test_padded_text_does_not_affect_output(inputs):

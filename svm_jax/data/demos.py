@@ -8,6 +8,7 @@ On-disk format (a directory):
 - ``episodes.npz``: arrays with leading axes [N, T] (episodes, control steps):
   ``rgb`` uint8 [N, T, H, W, 3]; ``depth`` float16 [N, T, H, W, 1] (metres);
   ``boxes`` [N, T, K, 4]; ``box_mask`` [N, T, K]; ``poses`` [N, T, K, K, 4];
+  ``hand_poses`` [N, T, K, 4];
   ``proprio`` [N, T, P]; ``actions`` [N, T, 7] in [-1, 1]; ``valid`` [N, T]
   (1 while the episode runs); per episode ``tokens`` [N, L] int32,
   ``token_mask`` [N, L], ``success`` [N], ``spatial_error_cm`` [N],
@@ -45,7 +46,7 @@ from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
 from svm_jax.env.spec import ChainSpec  # noqa: E402
 
-OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
+OBS_FIELDS = ("rgb", "depth", "boxes", "box_mask", "poses", "hand_poses", "proprio")
 
 
 def family_of(spec: Any) -> str:

@@ -50,6 +50,7 @@ class Obs(NamedTuple):
     boxes: jax.Array  # [K, 4] normalised (x_min, y_min, x_max, y_max)
     box_mask: jax.Array  # [K]
     poses: jax.Array  # [K, K, 4]
+    hand_poses: jax.Array  # [K, 4] each object relative to the hand (``hand_relative``)
     proprio: jax.Array  # [PROPRIO_DIM]
     tokens: jax.Array  # [L] int32 instruction token ids
     token_mask: jax.Array  # [L]
@@ -302,7 +303,7 @@ class TabletopEnv(Env):
             return self.state_obs_size
         n, k = self.cfg.image_size, len(self.catalogue)
         return {"rgb": (n, n, 3), "depth": (n, n, 1), "boxes": (k, 4), "poses": (k, k, 4),
-                "proprio": (PROPRIO_DIM,)}  # fmt: skip
+                "hand_poses": (k, 4), "proprio": (PROPRIO_DIM,)}  # fmt: skip
 
     @property
     def state_obs_size(self) -> int:
@@ -504,6 +505,20 @@ class TabletopEnv(Env):
             "steps": ep.steps.astype(jnp.float32),
         }
 
+    def hand_relative(
+        self, d: mjx.Data, pos: jax.Array, yaw: jax.Array, mask: jax.Array
+    ) -> jax.Array:
+        """[K, 4]: each object's pose relative to the hand, the pairwise pose of
+        ``render.pairwise_poses`` with the hand as the first body: (dx, dy, dz) from the
+        grip site to the object's centre (world axes, metres) and the object's yaw minus
+        the hand's, wrapped to (-pi, pi]; zero where the object is absent (``mask``)."""
+        ee = d.site_xpos[self.site]
+        r = d.site_xmat[self.site].reshape(3, 3)
+        hand_yaw = yaw_from_home(r, jnp.asarray(self.home_rot, r.dtype))
+        dth = yaw - hand_yaw
+        dth = jnp.arctan2(jnp.sin(dth), jnp.cos(dth))
+        return jnp.concatenate([pos - ee, dth[:, None]], -1) * mask[:, None]
+
     def proprio(self, d: mjx.Data, ep: Episode) -> jax.Array:
         """[PROPRIO_DIM]: hand position, two rotation columns, finger opening, and the
         controller's commanded pose relative to the hand (position / TARGET_LEASH, yaw /
@@ -538,7 +553,8 @@ class TabletopEnv(Env):
         box = jnp.clip(box, 0.0, 1.0) * mask[:, None]
         yaw = _yaw_of(d.xquat[self.obj_body])
         poses = render.pairwise_poses(pos, yaw, mask)
-        obs = Obs(rgb, depth, box, mask, poses, self.proprio(d, ep), ep.tokens, ep.token_mask)
+        hand = self.hand_relative(d, pos, yaw, mask)
+        obs = Obs(rgb, depth, box, mask, poses, hand, self.proprio(d, ep), ep.tokens, ep.token_mask)
         return obs, ep
 
     def _state_vector(self, d: mjx.Data, ep: Episode, pos: jax.Array) -> jax.Array:

@@ -1,7 +1,8 @@
-"""Geometric primitives as tokens (eq. 3): E_B = MLP_B(B), E_P = MLP_P(P).
+"""Geometric primitives as tokens (eq. 3): E_B = MLP_B(B) + MLP_H(P_hand), E_P = MLP_P(P).
 
-Boxes B [K, 4] become K box tokens; relative poses P [K, K, 4] become K*K pair
-tokens. Objects are slots, so each box token also gets a learned slot embedding
+Boxes B [K, 4] become K box tokens, each with its object's pose relative to the hand
+P_hand [K, 4] (the pairwise pose with the hand as the first body); relative poses
+P [K, K, 4] become K*K pair tokens. Objects are slots, so each box token also gets a learned slot embedding
 and pair (i, j) gets slot_i + slot_j (through separate row/column tables), which
 lets the fusion attention link a relation to its two objects.
 
@@ -61,10 +62,12 @@ def pooled_pairs(e_p: jax.Array, m_p: jax.Array, k: int) -> jax.Array:
 
 
 class GeometryEncoder(nnx.Module):
-    """(boxes [B,K,4], poses [B,K,K,4], box_mask [B,K]) -> tokens [B, K + K*K, d], mask."""
+    """(boxes [B,K,4], poses [B,K,K,4], box_mask [B,K], hand_poses [B,K,4]) -> box and
+    pair tokens, masks."""
 
     def __init__(self, max_objects: int, hidden: int, d: int, *, rngs: nnx.Rngs):
         self.mlp_b = MLP((4, hidden, d), rngs=rngs)
+        self.mlp_h = MLP((4, hidden, d), rngs=rngs)
         self.mlp_p = MLP((4, hidden, d), rngs=rngs)
         init = nnx.initializers.normal(0.02)
         self.slot = nnx.Param(init(rngs.params(), (max_objects, d)))
@@ -72,12 +75,12 @@ class GeometryEncoder(nnx.Module):
         self.slot_col = nnx.Param(init(rngs.params(), (max_objects, d)))
 
     def __call__(
-        self, boxes: jax.Array, poses: jax.Array, box_mask: jax.Array
+        self, boxes: jax.Array, poses: jax.Array, box_mask: jax.Array, hand_poses: jax.Array
     ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """Returns (E_B [B,K,d], mask_B [B,K], E_P [B,K*K,d], mask_P [B,K*K]); masks float 0/1."""
         b, k = box_mask.shape
         box_mask = box_mask.astype(boxes.dtype)
-        e_b = self.mlp_b(boxes * 2.0 - 1.0) + self.slot[...]
+        e_b = self.mlp_b(boxes * 2.0 - 1.0) + self.mlp_h(hand_poses) + self.slot[...]
         rel = self.slot_row[...][:, None] + self.slot_col[...][None, :]
         e_p = (self.mlp_p(poses) + rel).reshape(b, k * k, -1)
         m_p = pair_mask(box_mask)

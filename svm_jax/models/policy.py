@@ -39,7 +39,7 @@ from svm_jax.models.vit import ViT, grid_tokens
 COMPONENTS = ("norm", "vit", "resnet", "geometry", "fusion", "decoder", "heads")
 """Top-level submodules of Policy, in data-flow order (used by bench.params)."""
 
-POLICY_OBS = ("rgb", "depth", "boxes", "box_mask", "poses", "proprio")
+POLICY_OBS = ("rgb", "depth", "boxes", "box_mask", "poses", "hand_poses", "proprio")
 """The observation fields the policy reads: the env's ``tabletop.Obs`` without the
 instruction tokens, which reach the policy encoded (``text_tokens``)."""
 
@@ -52,6 +52,7 @@ class PolicyObs(NamedTuple):
     boxes: jax.Array  # [..., K, 4] normalised (x_min, y_min, x_max, y_max)
     box_mask: jax.Array  # [..., K]
     poses: jax.Array  # [..., K, K, 4]
+    hand_poses: jax.Array  # [..., K, 4]
     proprio: jax.Array  # [..., PROPRIO_DIM]
 
 
@@ -209,7 +210,7 @@ class Policy(nnx.Module):
         v_rgb = self.vit(obs.rgb)
         fmap = self.resnet(obs.depth)
         v_depth = grid_tokens(fmap, self.grid)
-        e_b, m_b, e_p, m_p = self.geometry(obs.boxes, obs.poses, obs.box_mask)
+        e_b, m_b, e_p, m_p = self.geometry(obs.boxes, obs.poses, obs.box_mask, obs.hand_poses)
         b, k = m_b.shape
         masks = modality_masks(gates, m_b, m_p, b)
         roi_rgb = roi_align(v_rgb.reshape(b, self.grid, self.grid, -1), obs.boxes)

@@ -40,6 +40,7 @@ def random_obs(seed: int, cfg: Config, lead: tuple[int, ...], n_present: int = -
         boxes=f(boxes),
         box_mask=f(box_mask),
         poses=f(0.3 * rng.normal(size=(*lead, k, k, 4))),
+        hand_poses=f(0.3 * rng.normal(size=(*lead, k, 4))),
         proprio=f(rng.normal(size=(*lead, PROPRIO_DIM))),
     )
 
