@@ -12,7 +12,7 @@ from flax import nnx
 from svm_jax import pretrain
 from svm_jax.config import PROPRIO_DIM, get_preset, replace
 from svm_jax.cotrl import ppo
-from svm_jax.models import Gates, build, normalize
+from svm_jax.models import Gates, build, geometry, normalize
 from svm_jax.models.testing import fast_rngs, random_obs, random_text
 
 _TINY = get_preset("tiny")
@@ -29,7 +29,6 @@ def _demos(seed=0, n=3, t=5, k=3, hw=4):
         "depth": r.uniform(0.3, 3.0, (n, t, hw, hw, 1)).astype(np.float16),
         "box_mask": box_mask,
         "poses": r.normal(2.0, 3.0, (n, t, k, k, 4)).astype(np.float32),
-        "hand_poses": r.normal(-1.0, 2.0, (n, t, k, 4)).astype(np.float32),
         "proprio": r.normal(1.0, 0.1, (n, t, PROPRIO_DIM)).astype(np.float32),
         "actions": r.uniform(-1, 1, (n, t, 7)).astype(np.float32),
         "valid": (np.arange(t)[None] < np.array([[5], [3], [4]])).astype(np.float32),
@@ -46,7 +45,6 @@ def test_statistics_match_float64_numpy_over_valid_steps_of_successful_episodes_
                  ("rgb", d["rgb"][v].reshape(-1, 3) / 255.0),
                  ("depth", d["depth"][v].reshape(-1, 1)),
                  ("poses", np.concatenate([d["poses"][v][:, 0, 1], d["poses"][v][:, 1, 0]])),
-                 ("hand_poses", d["hand_poses"][v][:, :2].reshape(-1, 4)),
                  ):  # fmt: skip
         m, sd = ref(x)
         np.testing.assert_allclose(s[f]["mean"], m, rtol=1e-6, atol=1e-7, err_msg=f)
@@ -57,7 +55,7 @@ def test_statistics_match_float64_numpy_over_valid_steps_of_successful_episodes_
 
 def _stats(seed):
     r = np.random.default_rng(seed)
-    dims = {"rgb": 3, "depth": 1, "poses": 4, "hand_poses": 4, "proprio": PROPRIO_DIM, "action": 7}
+    dims = {"rgb": 3, "depth": 1, "poses": 4, "proprio": PROPRIO_DIM, "action": 7}
     return {f: {"mean": r.normal(0, 1, n).tolist(), "std": r.uniform(0.2, 3, n).tolist()}
             for f, n in dims.items()}  # fmt: skip
 
@@ -74,8 +72,7 @@ def test_the_policy_normalises_inputs_and_denormalises_actions():
          for f in stats}  # fmt: skip
     z = lambda f, x: (x - a[f][0]) / a[f][1]
     pre = obs._replace(rgb=z("rgb", obs.rgb), depth=z("depth", obs.depth),
-                       poses=z("poses", obs.poses), hand_poses=z("hand_poses", obs.hand_poses),
-                       proprio=z("proprio", obs.proprio))  # fmt: skip
+                       poses=z("poses", obs.poses), proprio=z("proprio", obs.proprio))  # fmt: skip
 
     def run(p, o, pr):
         pol = nnx.merge(g, p)
@@ -145,3 +142,15 @@ def test_roi_align_matches_scipy_bilinear_sampling_and_pooled_pairs_average_pres
     out = np.asarray(pooled_pairs(jnp.asarray(e), jnp.asarray(m.reshape(1, 9)), 3))
     np.testing.assert_allclose(out[0, 0], e[0, 1], atol=1e-6)  # (0, 1) is object 0's only pair
     np.testing.assert_allclose(out[0, 2], 0.0)
+
+
+def test_hand_features_resolve_the_near_field_and_wrap_the_yaw():
+    hp = np.array([[0.01, -0.3, 0.0, np.pi], [0.0, 0.002, -0.05, -np.pi / 2]], np.float32)
+    f = np.asarray(geometry.hand_features(jnp.asarray(hp)))
+    off = hp[:, :3].astype(np.float64)
+    ref = np.concatenate(
+        [off / geometry.HAND_SCALE, np.tanh(off / geometry.HAND_NEAR),
+         np.sin(hp[:, 3:]), np.cos(hp[:, 3:])], -1,
+    )  # fmt: skip
+    np.testing.assert_allclose(f, ref, atol=1e-6)
+    assert f[1, 4] > 0.09  # 2 mm is a tenth of the near field's range, 1 % of the linear one

@@ -1,7 +1,8 @@
 """Geometric primitives as tokens (eq. 3): E_B = MLP_B(B) + MLP_H(P_hand), E_P = MLP_P(P).
 
 Boxes B [K, 4] become K box tokens, each with its object's pose relative to the hand
-P_hand [K, 4] (the pairwise pose with the hand as the first body); relative poses
+P_hand [K, 4] (the pairwise pose with the hand as the first body, ``hand_features``);
+relative poses
 P [K, K, 4] become K*K pair tokens. Objects are slots, so each box token also gets a learned slot embedding
 and pair (i, j) gets slot_i + slot_j (through separate row/column tables), which
 lets the fusion attention link a relation to its two objects.
@@ -18,6 +19,23 @@ import jax.numpy as jnp
 from flax import nnx
 
 from svm_jax.models.layers import MLP, zero_masked
+
+HAND_SCALE = 0.25
+"""Metres: the hand-relative offsets' linear scale (the workspace is about +-0.3 m)."""
+HAND_NEAR = 0.02
+"""Metres: the scale of their near-field part, tanh(offset / HAND_NEAR), which resolves
+the last centimetres the expert's grasp and push decisions are made at (a state MLP
+went from 3-6 % to 22-50 % of new layouts with it; BUILD_NOTES, Training)."""
+
+
+def hand_features(hand_poses: jax.Array) -> jax.Array:
+    """[..., K, 4] (dx, dy, dz, dyaw) -> [..., K, 8]: offset / HAND_SCALE,
+    tanh(offset / HAND_NEAR), sin and cos of the yaw; a fixed encoding, as boxes'
+    (the normaliser's per-feature statistics would squeeze the near field)."""
+    off, yaw = hand_poses[..., :3], hand_poses[..., 3:]
+    return jnp.concatenate(
+        [off / HAND_SCALE, jnp.tanh(off / HAND_NEAR), jnp.sin(yaw), jnp.cos(yaw)], -1
+    )
 
 
 def pair_mask(box_mask: jax.Array) -> jax.Array:
@@ -67,7 +85,7 @@ class GeometryEncoder(nnx.Module):
 
     def __init__(self, max_objects: int, hidden: int, d: int, *, rngs: nnx.Rngs):
         self.mlp_b = MLP((4, hidden, d), rngs=rngs)
-        self.mlp_h = MLP((4, hidden, d), rngs=rngs)
+        self.mlp_h = MLP((8, hidden, d), rngs=rngs)
         self.mlp_p = MLP((4, hidden, d), rngs=rngs)
         init = nnx.initializers.normal(0.02)
         self.slot = nnx.Param(init(rngs.params(), (max_objects, d)))
@@ -80,7 +98,7 @@ class GeometryEncoder(nnx.Module):
         """Returns (E_B [B,K,d], mask_B [B,K], E_P [B,K*K,d], mask_P [B,K*K]); masks float 0/1."""
         b, k = box_mask.shape
         box_mask = box_mask.astype(boxes.dtype)
-        e_b = self.mlp_b(boxes * 2.0 - 1.0) + self.mlp_h(hand_poses) + self.slot[...]
+        e_b = self.mlp_b(boxes * 2.0 - 1.0) + self.mlp_h(hand_features(hand_poses)) + self.slot[...]
         rel = self.slot_row[...][:, None] + self.slot_col[...][None, :]
         e_p = (self.mlp_p(poses) + rel).reshape(b, k * k, -1)
         m_p = pair_mask(box_mask)

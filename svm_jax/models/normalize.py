@@ -12,12 +12,12 @@ them into a params state. The train command also stores them as
     rgb      [3]   per channel, of the [0, 1] image
     depth    [1]   over pixels (metres; misses included)
     poses    [4]   per component, over the pairs of present objects (i != j)
-    hand_poses [4] per component, over present objects
     proprio  [P]   per component
     action   [7]   per component: the previous-action input is normalised, the
                    heads' mean (and chunk) are de-normalised, log-std shifted by log std
 
-Boxes are not normalised: they are image coordinates, already mapped to [-1, 1].
+Boxes are not normalised: they are image coordinates, already mapped to [-1, 1]; nor
+are the hand-relative poses, which ``geometry.hand_features`` encodes at fixed scales.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-FIELDS = ("rgb", "depth", "poses", "hand_poses", "proprio", "action")
+FIELDS = ("rgb", "depth", "poses", "proprio", "action")
 STD_FLOOR = 1e-3
 """Smallest std kept: a constant feature (a gripper that never opened) is centred, not blown up."""
 
@@ -56,17 +56,15 @@ class Normalizer(nnx.Module):
     """The statistics of every normalised field (``FIELDS``)."""
 
     def __init__(self, proprio_dim: int, action_dim: int):
-        self.rgb, self.depth, self.poses, self.hand_poses = Stats(3), Stats(1), Stats(4), Stats(4)
+        self.rgb, self.depth, self.poses = Stats(3), Stats(1), Stats(4)
         self.proprio, self.action = Stats(proprio_dim), Stats(action_dim)
 
     def obs(self, obs: Any) -> Any:
-        """The observation with rgb, depth, poses, hand_poses and proprio normalised
-        (``_replace``)."""
+        """The observation with rgb, depth, poses and proprio normalised (``_replace``)."""
         return obs._replace(
             rgb=self.rgb(obs.rgb),
             depth=self.depth(obs.depth),
             poses=self.poses(obs.poses),
-            hand_poses=self.hand_poses(obs.hand_poses),
             proprio=self.proprio(obs.proprio),
         )
 
@@ -92,7 +90,7 @@ def _moments(x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def statistics(data: dict[str, np.ndarray], max_episodes: int = 256) -> dict[str, dict]:
     """Per-feature mean / std of a demonstration set (``svm_jax.data.demos`` arrays:
     rgb uint8 [N, T, H, W, 3], depth [N, T, H, W, 1], box_mask [N, T, K], poses
-    [N, T, K, K, 4], hand_poses [N, T, K, 4], proprio [N, T, P], actions [N, T, 7], valid [N, T], success [N])
+    [N, T, K, K, 4], proprio [N, T, P], actions [N, T, 7], valid [N, T], success [N])
     over the valid steps of its successful episodes (the ones trained on; all of them
     without ``success``); the images over the first ``max_episodes`` of those.
 
@@ -112,7 +110,6 @@ def statistics(data: dict[str, np.ndarray], max_episodes: int = 256) -> dict[str
         "rgb": _moments(rgb, px),
         "depth": _moments(np.asarray(data["depth"][e], np.float32), px),
         "poses": _moments(np.asarray(data["poses"]), pair),
-        "hand_poses": _moments(np.asarray(data["hand_poses"]), present & valid[:, :, None]),
         "proprio": _moments(np.asarray(data["proprio"]), valid),
         "action": _moments(np.asarray(data["actions"]), valid),
     }
