@@ -4,7 +4,8 @@ Tokens X = [V_RGB (N) | V_Depth (N) | O (K) | E_P (K*K)], each modality
 projected to d and tagged with a learned type embedding (grid tokens also share a
 learned 2-D position embedding). O are object tokens: slot k's box token E_B,
 the mean of its pair tokens E_P(k, .), and the RGB and depth features pooled inside
-its box (RoIAlign on the ViT grid and the ResNet map, ``geometry.roi_align``), as a
+its box (RoIAlign on the ViT grid, on the image's pixels, which keeps the object's
+colour that the coarse grid blurs, and on the ResNet map: ``geometry.roi_align``), as a
 detector's crop would give them. H = Attn(X, T): pre-LN blocks of masked
 self-attention over X, cross-attention from X to the text tokens T, and an MLP.
 
@@ -182,7 +183,7 @@ class Fusion(nnx.Module):
         self.depth_proj = nnx.Linear(d_depth, d, rngs=rngs)
         self.text_proj = nnx.Linear(d_text, d, rngs=rngs)
         self.text_ln = nnx.LayerNorm(d, rngs=rngs)
-        self.obj_rgb = nnx.Linear(d_rgb, d, rngs=rngs)
+        self.obj_rgb = nnx.Linear(d_rgb + 3, d, rngs=rngs)
         self.obj_depth = nnx.Linear(d_depth, d, rngs=rngs)
         self.obj_pairs = nnx.Linear(d, d, rngs=rngs)
         self.grid_pos = nnx.Param(init(rngs.params(), (1, grid * grid, d)))
@@ -202,7 +203,8 @@ class Fusion(nnx.Module):
         depth_on: jax.Array,
     ) -> jax.Array:
         """Object tokens O [B, K, d]: box token e_b [B, K, d] + its pooled pair tokens
-        [B, K, d] + RGB [B, K, d_rgb] and depth [B, K, d_depth] features inside its box;
+        [B, K, d] + RGB [B, K, d_rgb + 3] (ViT features and the pixels' colour) and depth
+        [B, K, d_depth] features inside its box;
         depth_on [B] = False drops the depth part (the depth gate)."""
         depth = self.obj_depth(roi_depth) * depth_on[:, None, None].astype(e_b.dtype)
         return e_b + self.obj_pairs(pairs) + self.obj_rgb(roi_rgb) + depth

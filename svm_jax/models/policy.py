@@ -213,7 +213,10 @@ class Policy(nnx.Module):
         e_b, m_b, e_p, m_p = self.geometry(obs.boxes, obs.poses, obs.box_mask, obs.hand_poses)
         b, k = m_b.shape
         masks = modality_masks(gates, m_b, m_p, b)
-        roi_rgb = roi_align(v_rgb.reshape(b, self.grid, self.grid, -1), obs.boxes)
+        roi_rgb = jnp.concatenate(  # the ViT's features and the pixels' own colour
+            [roi_align(v_rgb.reshape(b, self.grid, self.grid, -1), obs.boxes),
+             roi_align(obs.rgb, obs.boxes)], -1,
+        )  # fmt: skip
         roi_depth = roi_align(fmap, obs.boxes)
         pairs = pooled_pairs(e_p, masks[2], k)
         objects = self.fusion.objects(e_b, pairs, roi_rgb, roi_depth, masks[0])
