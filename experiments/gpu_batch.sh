@@ -19,7 +19,7 @@
 #      failures per task family and expert mode. CHUNKS=1 or 16 for one half. The expert's
 #      episodes are cached in /tmp: a call cut off by the limit, repeated at once on the
 #      warm machine, skips them (on CPU the table takes hours)
-#   7: the tiny VLA trained at GPU scale (issue 5): 256 demonstrations, 3000 BC steps of 32
+#   7: the tiny VLA trained at GPU scale (issue 5): 256 demonstrations, STEPS=3000 BC steps of 32
 #      whole episodes, no CoT-RL, 64 seen evaluation episodes; CHUNK=16 (default) or 1 for
 #      model.action_chunk. The run directory (runs/gpu7-c$CHUNK, ignored) stays on the warm
 #      machine: a call cut off by the limit, repeated at once, resumes it; the second CHUNK
@@ -86,7 +86,7 @@ fi
 if [ "$part" = 7 ]; then
   c=${CHUNK:-16}; r=runs/gpu7-c$c; other=$(ls -d runs/gpu7-c*/demos 2>/dev/null | head -1)
   if [ -f $r/config.json ]; then args="--resume $r"; else
-    args="--run $r --train.demo_episodes 256 --train.demo_batch 128 --train.bc_steps 3000 \
+    args="--run $r --train.demo_episodes 256 --train.demo_batch 128 --train.bc_steps ${STEPS:-3000} \
       --train.bc_batch 32 --train.bc_window 0 --train.ckpt_every 500 --train.log_every 100 \
       --train.cotrl_steps 0 --train.eval_episodes 64 --train.eval_batch 64 --model.action_chunk $c \
       ${TEXT:---text.encoder t5}"
