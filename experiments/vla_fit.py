@@ -15,6 +15,9 @@ demonstrations:
 - R^2 of the predicted translation and gripper against the expert's, over the first
   four steps (where the expert heads for the object: the action is a function of
   where the object is) and over the whole episode;
+- the same R^2 with an input taken away from the trained policy: each episode given
+  another's instruction, and the geometry, depth and RGB-only gates (what its fit
+  relies on; a fit that ignores the instruction cannot know which object to move);
 - closed-loop replay: the policy from the first ``--episodes`` demonstrations' own
   initial states (the "train" bank, the demonstrations' keys), success [Wilson 95 %]
   next to the expert's on the same layouts.
@@ -54,16 +57,17 @@ from svm_jax.runs import load_policy, load_text  # noqa: E402
 SLICE = 32
 
 
-def teacher_forced(g, params, data, table, rows, window: int) -> np.ndarray:
+def teacher_forced(g, params, data, table, rows, window: int, gates=None) -> np.ndarray:
     """Predicted mean actions [len(rows), T, 7], the decoder over windows of ``window``
-    steps from an empty state (0 = the whole episode)."""
+    steps from an empty state (0 = the whole episode); ``gates``: the input ablation."""
+    gates = Gates.make() if gates is None else gates
     policy = nnx.merge(g, params)
     t_all = data["valid"].shape[1]
     w = window or t_all
 
     @jax.jit
-    def pred(obs, tok, mask):
-        return policy.forward_sequence(policy.encode_sequence(obs, tok, mask, Gates.make())).mean
+    def pred(obs, tok, mask, gates):
+        return policy.forward_sequence(policy.encode_sequence(obs, tok, mask, gates)).mean
 
     out = np.zeros((len(rows), t_all, 7), np.float32)
     for s in range(0, t_all, w):
@@ -74,7 +78,7 @@ def teacher_forced(g, params, data, table, rows, window: int) -> np.ndarray:
         n = sl.stop - sl.start
         pad = lambda a, n=n: np.pad(a, [(0, 0), (0, w - n)] + [(0, 0)] * (a.ndim - 2))
         obs = PolicyObs(*(jnp.asarray(pad(f[k]), jnp.float32) for k in POLICY_OBS))
-        out[:, sl] = np.asarray(pred(obs, table.tokens[rows], table.mask[rows]))[:, :n]
+        out[:, sl] = np.asarray(pred(obs, table.tokens[rows], table.mask[rows], gates))[:, :n]
     return out
 
 
@@ -121,6 +125,19 @@ def main(argv: list[str] | None = None) -> None:
     first = valid * (np.arange(valid.shape[1]) < 4)
     r2_first, r2_all = r2(p_full, acts, first), r2(p_full, acts, valid)
     print("full", full, "window", win, flush=True)
+    # inputs taken away from the trained policy: what its fit relies on
+    nxt = np.roll(np.arange(len(meta["instructions"])), -1)  # each episode: the next one's
+    other = agent.Instructions(table.tokens[nxt], table.mask[nxt], table.goal[nxt])
+    mse = lambda p: float(((p - acts) ** 2).mean(-1)[valid > 0].mean())
+    ablations = [("every input", r2_first, r2_all, mse(p_full))]
+    for name, tab, gates in (
+        ("another episode's instruction", other, None),
+        ("no geometry (boxes, poses, object tokens)", table, Gates.make(use_geometry=0.0)),
+        ("no depth", table, Gates.make(use_depth=0.0)),
+        ("RGB and text only", table, Gates.make(rgb_only=1.0)),
+    ):
+        p = teacher_forced(g, params, data, tab, rows, 0, gates)
+        ablations.append((name, r2(p, acts, first), r2(p, acts, valid), mse(p)))
 
     # closed-loop replay of the demonstrations' layouts: the demos phase's env and keys
     t = cfg.train
@@ -156,6 +173,12 @@ def main(argv: list[str] | None = None) -> None:
     for name, v in (("first 4 steps", r2_first), ("all valid steps", r2_all)):
         cells = ("-" if np.isnan(v[i]) else f"{v[i]:.2f}" for i in (0, 1, 2, 6))
         md.append(f"| {name} | " + " | ".join(cells) + " |")
+    md.append("")
+    md.append("| teacher forced on (decoder from t = 0) | R^2 x, y: first 4 steps | R^2 x, y: "
+              "all steps | MSE, all steps |")  # fmt: skip
+    md.append("|---|---|---|---|")
+    for name, a, b, mse in ablations:
+        md.append(f"| {name} | {a[0]:.2f}, {a[1]:.2f} | {b[0]:.2f}, {b[1]:.2f} | {mse:.4f} |")
     md.append("")
     md.append("| replay of the same layouts | episodes | success % [95 %] |")
     md.append("|---|---|---|")
