@@ -33,13 +33,16 @@ from svm_jax.models.policy import POLICY_OBS, PolicyObs, gaussian_log_prob
 
 
 class BCBatch(NamedTuple):
-    """obs: PolicyObs [B, T, ...]; actions [B, T, 7]; valid [B, T]; text tokens [B, L, d], mask [B, L]."""
+    """obs: PolicyObs [B, T, ...]; actions [B, T, 7]; valid [B, T]; text tokens [B, L, d],
+    mask [B, L]; objects [B, POINTERS] int32: the slots of the task's objects A and B
+    (-1: none to point at; None: no pointer supervision)."""
 
     obs: PolicyObs
     actions: jax.Array
     valid: jax.Array
     text_tokens: jax.Array
     text_mask: jax.Array
+    objects: jax.Array | None = None
 
 
 def to_batch(host: dict[str, np.ndarray], text_tokens: jax.Array, text_mask: jax.Array) -> BCBatch:
@@ -53,20 +56,29 @@ def to_batch(host: dict[str, np.ndarray], text_tokens: jax.Array, text_mask: jax
     f["depth"] = host["depth"].astype(np.float32)
     obs = PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
     e = jnp.asarray(host["episode"])
+    objects = host.get("target_objects")
     return BCBatch(
         obs, jnp.asarray(host["actions"], jnp.float32), jnp.asarray(host["valid"], jnp.float32),
-        text_tokens[e], text_mask[e],
+        text_tokens[e], text_mask[e], None if objects is None else jnp.asarray(objects, jnp.int32),
     )  # fmt: skip
 
 
 def bc_loss(
-    graphdef: nnx.GraphDef, params: nnx.State, batch: BCBatch, gates: Gates, nll_weight: float
+    graphdef: nnx.GraphDef,
+    params: nnx.State,
+    batch: BCBatch,
+    gates: Gates,
+    nll_weight: float,
+    pointer_weight: float = 0.0,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Eq. 6 (+ the log-std term) over valid steps; metrics mse, nll, loss."""
+    """Eq. 6 (+ the log-std term, + the pointer term) over valid steps; metrics mse, nll,
+    loss (and pointer_ce, pointer_acc with ``batch.objects``)."""
     policy = nnx.merge(graphdef, params)
     a = batch.actions
     prev = jnp.concatenate([jnp.zeros_like(a[:, :1]), a[:, :-1]], axis=1)
-    x = policy.encode_sequence(batch.obs, batch.text_tokens, batch.text_mask, gates, prev)
+    x, logits = policy.encode_sequence(
+        batch.obs, batch.text_tokens, batch.text_mask, gates, prev, pointers=True
+    )
     out = policy.forward_sequence(x)
     v = batch.valid
     n = jnp.maximum(v.sum(), 1.0)
@@ -75,6 +87,10 @@ def bc_loss(
     nll = nll / (n * a.shape[-1])
     loss = mse + nll_weight * nll
     metrics = {"mse": mse, "nll": nll}
+    if batch.objects is not None:  # which objects the instruction names: cross-entropy
+        ce, acc = pointer_loss(logits, batch.objects, v)
+        loss = loss + pointer_weight * ce
+        metrics |= {"pointer_ce": ce, "pointer_acc": acc}
     if out.chunk is not None:  # model.action_chunk: the next H - 1 actions, inside the window
         target, mask = chunk_targets(a, v, out.chunk.shape[-2])
         m = jnp.maximum(mask.sum(), 1.0)
@@ -82,6 +98,20 @@ def bc_loss(
         loss = loss + chunk_mse
         metrics["chunk_mse"] = chunk_mse
     return loss, {"loss": loss, **metrics}
+
+
+def pointer_loss(
+    logits: jax.Array, objects: jax.Array, valid: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Mean cross-entropy and accuracy of the object pointers over valid steps and the
+    pointers with a target. logits [B, T, P, K]; objects [B, P] (-1: no target); valid [B, T]."""
+    k = logits.shape[-1]
+    has = (objects >= 0)[:, None, :] & (valid > 0)[..., None]  # [B, T, P]
+    target = jax.nn.one_hot(jnp.clip(objects, 0, k - 1), k)[:, None]  # [B, 1, P, K]
+    ce = -jnp.sum(target * jax.nn.log_softmax(logits, axis=-1), axis=-1)
+    hit = jnp.argmax(logits, axis=-1) == jnp.clip(objects, 0, k - 1)[:, None]
+    m = jnp.maximum(has.sum(), 1)
+    return jnp.sum(jnp.where(has, ce, 0.0)) / m, jnp.sum(has & hit) / m
 
 
 def chunk_targets(actions: jax.Array, valid: jax.Array, h: int) -> tuple[jax.Array, jax.Array]:
@@ -118,9 +148,10 @@ def bc_update(
     batch: BCBatch,
     gates: Gates,
     nll_weight: float,
+    pointer_weight: float = 0.0,
 ) -> tuple[nnx.State, Any, dict[str, jax.Array]]:
     """One AdamW step on ``bc_loss``: (params, opt_state, metrics incl. grad_norm)."""
-    loss = lambda p: bc_loss(graphdef, p, batch, gates, nll_weight)
+    loss = lambda p: bc_loss(graphdef, p, batch, gates, nll_weight, pointer_weight)
     grads, m = jax.grad(loss, has_aux=True)(params)
     updates, opt_state = tx.update(grads, opt_state, params)
     m = m | {"grad_norm": optax.global_norm(grads)}
@@ -137,11 +168,11 @@ def make_bc_step(
     (``place_params``, ``global_batch``) so every call hits the one executable.
     """
     gates = Gates.make()
-    w = cfg.train.bc_nll_weight
+    w, pw = cfg.train.bc_nll_weight, cfg.train.bc_pointer_weight
 
     def step(params: nnx.State, opt_state: Any, batch: BCBatch):
         batch = sharding.constrain_batch(batch, mesh)
-        params, opt_state, m = bc_update(graphdef, tx, params, opt_state, batch, gates, w)
+        params, opt_state, m = bc_update(graphdef, tx, params, opt_state, batch, gates, w, pw)
         params, opt_state = sharding.constrain_params((params, opt_state), mesh)
         return params, opt_state, m
 

@@ -167,6 +167,20 @@ def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     return data, json.loads((p / "meta.json").read_text())
 
 
+POINTED = ("place_offset", "stack", "inside", "push")
+"""Families whose spec names (A, B): the moved object and its reference."""
+
+
+def target_objects(meta: dict) -> np.ndarray:
+    """[N, 2] int32: each episode's (A, B) object slots from its spec (``meta["specs"]``),
+    -1 where the task has no such pair (order_by_size, long-horizon chains)."""
+    out = np.full((len(meta["specs"]), 2), -1, np.int32)
+    for i, s in enumerate(meta["specs"]):
+        if s.get("family") in POINTED:
+            out[i] = s["objects"][:2]
+    return out
+
+
 def batch_at(
     data: dict[str, np.ndarray],
     step: int,

@@ -14,9 +14,11 @@ The step input x_t pools H with the paper's modality-specific gates:
 * instruction-guided text attention: a learned query, shifted by the masked mean
   of the instruction, attends over the text tokens (so content words such as
   "push" / "rotate" can dominate the pooled instruction vector);
-* instruction-guided object pooling: a learned query, shifted by the pooled
-  instruction, attends over the object tokens of H (which object the instruction
-  names);
+* instruction-guided object pointers: two queries from the pooled instruction (the
+  object the task moves, A, and its reference, B) score the object tokens of H, and
+  each pools them by its softmax over the present objects (which objects the
+  instruction names; ``StepInput.pointer_logits`` are what pretraining supervises,
+  ``pretrain.bc_loss``);
 * instruction-guided visual pooling: a learned query, shifted by that pooled
   instruction, attends over H; spatial tokens (depth, boxes, poses) get their
   softmax weight multiplied by alpha_geo (a learned scalar, > 0, initialised
@@ -41,6 +43,8 @@ from svm_jax.models.layers import MLP, MultiHeadAttention, zero_masked
 TOKEN_KINDS = ("rgb", "depth", "object", "pair")
 """The kinds of fused token, in order (``Fusion.tokens``' kinds index it)."""
 OBJECT = TOKEN_KINDS.index("object")
+POINTERS = 2
+"""Object pointers of the step input: the object a task moves (A) and its reference (B)."""
 
 
 class Gates(NamedTuple):
@@ -120,17 +124,16 @@ class StepInput(nnx.Module):
         self.text_query = nnx.Param(init(rngs.params(), (1, 1, d)))
         self.text_ctx = nnx.Linear(d, d, rngs=rngs)
         self.text_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
-        self.obj_query = nnx.Param(init(rngs.params(), (1, 1, d)))
-        self.obj_ctx = nnx.Linear(d, d, rngs=rngs)
-        self.obj_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
+        self.ptr_query = nnx.Linear(d, POINTERS * d, rngs=rngs)
+        self.ptr_key = nnx.Linear(d, d, rngs=rngs)
         self.vis_query = nnx.Param(init(rngs.params(), (1, 1, d)))
         self.vis_ctx = nnx.Linear(d, d, rngs=rngs)
         self.vis_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
         self.log_alpha_geo = nnx.Param(jnp.asarray(math.log(alpha_geo), jnp.float32))
         self.proprio = MLP((proprio_dim, d, d), rngs=rngs)
         self.prev_action = nnx.Linear(action_dim, d, rngs=rngs)
-        self.ln = nnx.LayerNorm(5 * d, rngs=rngs)
-        self.out = nnx.Linear(5 * d, d, rngs=rngs)
+        self.ln = nnx.LayerNorm((4 + POINTERS) * d, rngs=rngs)
+        self.out = nnx.Linear((4 + POINTERS) * d, d, rngs=rngs)
 
     def __call__(
         self,
@@ -141,22 +144,28 @@ class StepInput(nnx.Module):
         text_mask: jax.Array,
         proprio: jax.Array,
         prev_action: jax.Array,
-    ) -> jax.Array:
+        objects: jax.Array,
+        obj_mask: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
         """h: [B, M, d]; h_mask: bool [B, M]; kinds: [M] token kinds (``TOKEN_KINDS``:
         depth, object and pair tokens are spatial); text: [B, L, d]; text_mask: bool
-        [B, L]; proprio: [B, P]; prev_action: [B, 7]. Returns x_t: [B, d]."""
-        b = h.shape[0]
+        [B, L]; proprio: [B, P]; prev_action: [B, 7]; objects: [B, K, d], H's object
+        tokens; obj_mask: bool [B, K]. Returns x_t [B, d] and the pointer logits
+        [B, POINTERS, K] (-1e9 at absent objects)."""
+        b, d = h.shape[0], h.shape[-1]
         spatial = (kinds > 0).astype(h.dtype)
         q_t = self.text_query[...] + self.text_ctx(masked_mean(text, text_mask))[:, None]
         t_pool = self.text_pool(q_t, text, text_mask[:, None, :])
-        q_o = self.obj_query[...] + self.obj_ctx(t_pool)
-        o_pool = self.obj_pool(q_o, h, (h_mask & (kinds == OBJECT))[:, None, :])
+        q_o = self.ptr_query(t_pool[:, 0]).reshape(b, POINTERS, d)
+        logits = jnp.einsum("bpd,bkd->bpk", q_o, self.ptr_key(objects)) / math.sqrt(d)
+        logits = jnp.where(obj_mask[:, None, :], logits, -1e9)
+        o_pool = jnp.einsum("bpk,bkd->bpd", jax.nn.softmax(logits, axis=-1), objects)
         q_v = self.vis_query[...] + self.vis_ctx(t_pool)
         bias = jnp.broadcast_to(spatial * self.log_alpha_geo[...], (b, spatial.shape[0]))
         v_pool = self.vis_pool(q_v, h, h_mask[:, None, :], logit_bias=bias)
-        feats = [v_pool[:, 0], o_pool[:, 0], t_pool[:, 0], self.proprio(proprio),
-                 self.prev_action(prev_action)]  # fmt: skip
-        return self.out(self.ln(jnp.concatenate(feats, axis=-1)))
+        feats = [v_pool[:, 0], o_pool.reshape(b, POINTERS * d), t_pool[:, 0],
+                 self.proprio(proprio), self.prev_action(prev_action)]  # fmt: skip
+        return self.out(self.ln(jnp.concatenate(feats, axis=-1))), logits
 
 
 class Fusion(nnx.Module):

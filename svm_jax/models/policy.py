@@ -232,12 +232,14 @@ class Policy(nnx.Module):
         text_mask: jax.Array,
         gates: Gates,
         prev_action: jax.Array | None = None,
-    ) -> jax.Array:
+        pointers: bool = False,
+    ) -> jax.Array | tuple[jax.Array, jax.Array]:
         """One control step's decoder input.
 
         obs: Obs-like (see module doc); text_tokens: [B, L, d_text]; text_mask: [B, L];
         gates: Gates of [] or [B] arrays; prev_action: [B, 7] (None = zeros).
-        Returns x_t: [B, d].
+        Returns x_t: [B, d]; with ``pointers``, (x_t, the object pointers' logits
+        [B, POINTERS, K]).
         """
         obs = self.norm.obs(policy_obs(obs))
         h, mask, kinds, text = self._fused_tokens(obs, text_tokens, text_mask, gates)
@@ -245,9 +247,12 @@ class Policy(nnx.Module):
             prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
         else:
             prev_action = self.norm.action(prev_action)
-        return self.fusion.step_input(
-            h, mask, kinds, text, text_mask > 0.5, obs.proprio, prev_action
-        )
+        n, k = 2 * self.grid * self.grid, obs.box_mask.shape[-1]  # H = [rgb | depth | O | P]
+        x, logits = self.fusion.step_input(
+            h, mask, kinds, text, text_mask > 0.5, obs.proprio, prev_action,
+            h[:, n : n + k], mask[:, n : n + k],
+        )  # fmt: skip
+        return (x, logits) if pointers else x
 
     def encode_sequence(
         self,
@@ -256,10 +261,12 @@ class Policy(nnx.Module):
         text_mask: jax.Array,
         gates: Gates,
         prev_action: jax.Array | None = None,
-    ) -> jax.Array:
+        pointers: bool = False,
+    ) -> jax.Array | tuple[jax.Array, jax.Array]:
         """encode over time in one batch: obs fields [B, T, ...]; prev_action [B, T, 7].
 
-        Text and gates are per episode ([B, L, ...], [] or [B]). Returns x: [B, T, d].
+        Text and gates are per episode ([B, L, ...], [] or [B]). Returns x: [B, T, d];
+        with ``pointers``, (x, the pointer logits [B, T, POINTERS, K]).
         """
         b, t = obs.proprio.shape[:2]
         flat = lambda a: a.reshape(b * t, *a.shape[2:])
@@ -267,8 +274,11 @@ class Policy(nnx.Module):
         obs_flat = PolicyObs(*(flat(getattr(obs, f)) for f in POLICY_OBS))
         gates_flat = Gates(*(rep(jnp.broadcast_to(g, (b,))) for g in gates))
         prev = None if prev_action is None else flat(prev_action)
-        x = self.encode(obs_flat, rep(text_tokens), rep(text_mask), gates_flat, prev)
-        return x.reshape(b, t, -1)
+        x, logits = self.encode(
+            obs_flat, rep(text_tokens), rep(text_mask), gates_flat, prev, pointers=True
+        )
+        x = x.reshape(b, t, -1)
+        return (x, logits.reshape(b, t, *logits.shape[1:])) if pointers else x
 
     def forward_sequence(self, x: jax.Array) -> PolicyOut:
         """Parallel decoder (training). x: [B, T, d] -> mean, log_std [B, T, 7]; value [B, T]."""
