@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from svm_jax import pretrain
 from svm_jax.config import get_preset, replace
+from svm_jax.data import demos
 from svm_jax.models import Gates, build, entropy, gaussian_log_prob
 from svm_jax.models.policy import PolicyObs
 from svm_jax.models.testing import fast_rngs, normal, random_obs, random_text
@@ -251,3 +253,38 @@ def test_action_chunk_heads_bc_targets_and_the_actor_executing_them():
     np.testing.assert_allclose(a0, jnp.clip(o0.mean[0], -1, 1), rtol=1e-5, atol=1e-6)
     a1, carry = step(random_obs(5, CFG, (1,)), carry, key)
     np.testing.assert_allclose(a1, jnp.clip(o0.chunk[0, 0], -1, 1), rtol=1e-5, atol=1e-6)
+
+
+def test_pointers_score_present_objects_only_and_their_loss_matches_numpy(inputs):
+    obs, tokens, mask, prev = inputs
+    g, state = _split("mamba")
+    x, logits = nnx.merge(g, state).encode(obs, tokens, mask, Gates.make(), prev, pointers=True)
+    k = CFG.env.max_objects
+    assert x.shape == (B, CFG.model.d_model) and logits.shape == (B, 2, k)
+    absent = np.asarray(obs.box_mask) < 0.5
+    assert np.all(np.asarray(logits)[np.broadcast_to(absent[:, None], logits.shape)] == -1e9)
+    # the loss over [B, T, P, K] logits: -log softmax at the target, over valid steps and
+    # the pointers that have one (-1: none)
+    lg = normal(3, (B, T, 2, k))
+    objects = jnp.asarray([[1, 0], [4, -1]], jnp.int32)
+    valid = jnp.asarray([[1, 1, 1, 0], [1, 1, 0, 0]], jnp.float32)
+    ce, acc = pretrain.pointer_loss(lg, objects, valid)
+    l64 = np.asarray(lg, np.float64)
+    logp = l64 - np.log(np.exp(l64).sum(-1, keepdims=True))
+    terms, hits = [], []
+    for b in range(B):
+        for t in range(T):
+            for p in range(2):
+                o = int(objects[b, p])
+                if valid[b, t] > 0 and o >= 0:
+                    terms.append(-logp[b, t, p, o])
+                    hits.append(np.argmax(l64[b, t, p]) == o)
+    np.testing.assert_allclose(float(ce), np.mean(terms), rtol=1e-5)
+    np.testing.assert_allclose(float(acc), np.mean(hits), rtol=1e-6)
+
+
+def test_target_objects_are_the_specs_moved_object_and_reference():
+    meta = {"specs": [{"family": "push", "objects": [3, 1]},
+                      {"family": "order_by_size", "objects": [0, 2, 5]},
+                      {"chain": [{"family": "stack", "objects": [1, 2]}]}]}  # fmt: skip
+    np.testing.assert_array_equal(demos.target_objects(meta), [[3, 1], [-1, -1], [-1, -1]])
