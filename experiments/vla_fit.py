@@ -20,7 +20,8 @@ demonstrations:
   relies on; a fit that ignores the instruction cannot know which object to move);
 - closed-loop replay: the policy from the first ``--episodes`` demonstrations' own
   initial states (the "train" bank, the demonstrations' keys), success [Wilson 95 %]
-  next to the expert's on the same layouts.
+  next to the expert's on the same layouts; with ``--new N``, the policy, the expert
+  and a random policy on N layouts of the "eval" bank (none a demonstration's).
 
 Writes one markdown file with a generated provenance header.
 """
@@ -105,6 +106,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run", required=True)
     ap.add_argument("--episodes", type=int, default=16, help="demonstrations replayed")
     ap.add_argument("--phase", default="", help="checkpoint phase (default: the latest)")
+    ap.add_argument("--new", type=int, default=0, help="also this many new layouts (eval bank)")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
     root = Path(args.run)
@@ -151,6 +153,11 @@ def main(argv: list[str] | None = None) -> None:
     same = np.array_equal(res["bank_index"][:n], data["bank_index"][:n])
     pol = res["success"][rows]
     exp = data["success"][rows]
+    new = {}
+    if args.new:  # the seen split on the "eval" bank: layouts no demonstration has
+        from svm_jax.evaluate import Evaluator
+
+        new = Evaluator(cfg, text, [(g, params)], args.new).condition("seen")
 
     md = [provenance.header("Fit and replay of a trained run's policy", cfg.name)]
     md.append(
@@ -184,6 +191,14 @@ def main(argv: list[str] | None = None) -> None:
     md.append("|---|---|---|")
     md.append(f"| expert (the demonstrations) | {len(rows)} | {fmt_rate(exp)} |")
     md.append(f"| policy, closed loop | {len(rows)} | {fmt_rate(pol)} |")
+    if new:
+        md.append("")
+        md.append("| new layouts (the eval bank's seen split) | episodes | success % [95 %] |")
+        md.append("|---|---|---|")
+        for name in ("policy", "expert", "random"):
+            md.append(
+                f"| {name} | {len(new[name]['success'])} | {fmt_rate(new[name]['success'])} |"
+            )
     text_md = "\n".join(md) + "\n"
     print(text_md)
     if args.out:
