@@ -1,6 +1,6 @@
 """Does a trained run's policy fit its demonstrations, and does it act on them?
 
-    python experiments/vla_fit.py --run runs/tiny [--episodes 16] [--phase pretrain]
+    python experiments/vla_fit.py --run runs/tiny [--episodes 16] [--phase pretrain] [--new 32]
         [--out experiments/results/vla_fit_tiny.md]
 
 Reads a run directory of ``python -m svm_jax.train`` (its config, demonstrations,
