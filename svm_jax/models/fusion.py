@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from svm_jax.models.geometry import HAND_FEATURES
 from svm_jax.models.layers import MLP, MultiHeadAttention, zero_masked
 
 TOKEN_KINDS = ("rgb", "depth", "object", "pair")
@@ -117,6 +118,7 @@ class StepInput(nnx.Module):
         proprio_dim: int,
         action_dim: int,
         alpha_geo: float,
+        geo_dim: int,
         *,
         rngs: nnx.Rngs,
     ):
@@ -126,14 +128,15 @@ class StepInput(nnx.Module):
         self.text_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
         self.ptr_query = nnx.Linear(d, POINTERS * d, rngs=rngs)
         self.ptr_key = nnx.Linear(d, d, rngs=rngs)
+        self.pointed = MLP((POINTERS * geo_dim, d, d), rngs=rngs)
         self.vis_query = nnx.Param(init(rngs.params(), (1, 1, d)))
         self.vis_ctx = nnx.Linear(d, d, rngs=rngs)
         self.vis_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
         self.log_alpha_geo = nnx.Param(jnp.asarray(math.log(alpha_geo), jnp.float32))
         self.proprio = MLP((proprio_dim, d, d), rngs=rngs)
         self.prev_action = nnx.Linear(action_dim, d, rngs=rngs)
-        self.ln = nnx.LayerNorm((4 + POINTERS) * d, rngs=rngs)
-        self.out = nnx.Linear((4 + POINTERS) * d, d, rngs=rngs)
+        self.ln = nnx.LayerNorm((5 + POINTERS) * d, rngs=rngs)
+        self.out = nnx.Linear((5 + POINTERS) * d, d, rngs=rngs)
 
     def __call__(
         self,
@@ -146,11 +149,14 @@ class StepInput(nnx.Module):
         prev_action: jax.Array,
         objects: jax.Array,
         obj_mask: jax.Array,
+        geo: jax.Array,
     ) -> tuple[jax.Array, jax.Array]:
         """h: [B, M, d]; h_mask: bool [B, M]; kinds: [M] token kinds (``TOKEN_KINDS``:
         depth, object and pair tokens are spatial); text: [B, L, d]; text_mask: bool
         [B, L]; proprio: [B, P]; prev_action: [B, 7]; objects: [B, K, d], H's object
-        tokens; obj_mask: bool [B, K]. Returns x_t [B, d] and the pointer logits
+        tokens; obj_mask: bool [B, K]; geo: [B, K, geo_dim], each object's own geometric
+        features (zero where absent), which the pointers also pool, past the fusion, so the
+        action sees the named objects' poses directly. Returns x_t [B, d] and the pointer logits
         [B, POINTERS, K] (-1e9 at absent objects)."""
         b, d = h.shape[0], h.shape[-1]
         spatial = (kinds > 0).astype(h.dtype)
@@ -159,12 +165,14 @@ class StepInput(nnx.Module):
         q_o = self.ptr_query(t_pool[:, 0]).reshape(b, POINTERS, d)
         logits = jnp.einsum("bpd,bkd->bpk", q_o, self.ptr_key(objects)) / math.sqrt(d)
         logits = jnp.where(obj_mask[:, None, :], logits, -1e9)
-        o_pool = jnp.einsum("bpk,bkd->bpd", jax.nn.softmax(logits, axis=-1), objects)
+        w = jax.nn.softmax(logits, axis=-1)
+        o_pool = jnp.einsum("bpk,bkd->bpd", w, objects)
+        g_pool = jnp.einsum("bpk,bkf->bpf", w, geo).reshape(b, -1)
         q_v = self.vis_query[...] + self.vis_ctx(t_pool)
         bias = jnp.broadcast_to(spatial * self.log_alpha_geo[...], (b, spatial.shape[0]))
         v_pool = self.vis_pool(q_v, h, h_mask[:, None, :], logit_bias=bias)
-        feats = [v_pool[:, 0], o_pool.reshape(b, POINTERS * d), t_pool[:, 0],
-                 self.proprio(proprio), self.prev_action(prev_action)]  # fmt: skip
+        feats = [v_pool[:, 0], o_pool.reshape(b, POINTERS * d), self.pointed(g_pool),
+                 t_pool[:, 0], self.proprio(proprio), self.prev_action(prev_action)]  # fmt: skip
         return self.out(self.ln(jnp.concatenate(feats, axis=-1))), logits
 
 
@@ -201,7 +209,9 @@ class Fusion(nnx.Module):
             [FusionBlock(d, num_heads, mlp_ratio, rngs=rngs) for _ in range(num_layers)]
         )
         self.ln = nnx.LayerNorm(d, rngs=rngs)
-        self.step_input = StepInput(d, num_heads, proprio_dim, action_dim, alpha_geo, rngs=rngs)
+        self.step_input = StepInput(
+            d, num_heads, proprio_dim, action_dim, alpha_geo, HAND_FEATURES, rngs=rngs
+        )
 
     def objects(
         self,

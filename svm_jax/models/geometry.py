@@ -28,6 +28,10 @@ the last centimetres the expert's grasp and push decisions are made at (a state 
 went from 3-6 % to 22-50 % of new layouts with it; BUILD_NOTES, Training)."""
 
 
+HAND_FEATURES = 8
+"""Width of ``hand_features``."""
+
+
 def hand_features(hand_poses: jax.Array) -> jax.Array:
     """[..., K, 4] (dx, dy, dz, dyaw) -> [..., K, 8]: offset / HAND_SCALE,
     tanh(offset / HAND_NEAR), sin and cos of the yaw; a fixed encoding, as boxes'
@@ -85,7 +89,7 @@ class GeometryEncoder(nnx.Module):
 
     def __init__(self, max_objects: int, hidden: int, d: int, *, rngs: nnx.Rngs):
         self.mlp_b = MLP((4, hidden, d), rngs=rngs)
-        self.mlp_h = MLP((8, hidden, d), rngs=rngs)
+        self.mlp_h = MLP((HAND_FEATURES, hidden, d), rngs=rngs)
         self.mlp_p = MLP((4, hidden, d), rngs=rngs)
         init = nnx.initializers.normal(0.02)
         self.slot = nnx.Param(init(rngs.params(), (max_objects, d)))

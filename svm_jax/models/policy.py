@@ -29,7 +29,7 @@ from flax import nnx
 
 from svm_jax.config import PROPRIO_DIM, Config
 from svm_jax.models.fusion import Fusion, Gates, modality_masks
-from svm_jax.models.geometry import GeometryEncoder, pooled_pairs, roi_align
+from svm_jax.models.geometry import GeometryEncoder, hand_features, pooled_pairs, roi_align
 from svm_jax.models.mamba import MambaDecoder
 from svm_jax.models.normalize import Normalizer
 from svm_jax.models.resnet import DilatedResNet18
@@ -248,9 +248,11 @@ class Policy(nnx.Module):
         else:
             prev_action = self.norm.action(prev_action)
         n, k = 2 * self.grid * self.grid, obs.box_mask.shape[-1]  # H = [rgb | depth | O | P]
+        obj_on = mask[:, n : n + k]  # present and not gated off
+        geo = hand_features(obs.hand_poses) * obj_on[..., None].astype(h.dtype)
         x, logits = self.fusion.step_input(
             h, mask, kinds, text, text_mask > 0.5, obs.proprio, prev_action,
-            h[:, n : n + k], mask[:, n : n + k],
+            h[:, n : n + k], obj_on, geo,
         )  # fmt: skip
         return (x, logits) if pointers else x
 
