@@ -173,9 +173,11 @@ POINTED = ("place_offset", "stack", "inside", "push")
 
 def target_objects(meta: dict) -> np.ndarray:
     """[N, 2] int32: each episode's (A, B) object slots from its spec (``meta["specs"]``),
-    -1 where the task has no such pair (order_by_size, long-horizon chains)."""
-    out = np.full((len(meta["specs"]), 2), -1, np.int32)
-    for i, s in enumerate(meta["specs"]):
+    -1 where the task has no such pair (order_by_size, long-horizon chains) and for
+    every episode of a set saved without its specs."""
+    specs = meta.get("specs") or [{} for _ in meta["instructions"]]
+    out = np.full((len(specs), 2), -1, np.int32)
+    for i, s in enumerate(specs):
         if s.get("family") in POINTED:
             out[i] = s["objects"][:2]
     return out
