@@ -83,6 +83,23 @@ def teacher_forced(g, params, data, table, rows, window: int, gates=None) -> np.
     return out
 
 
+def pointer_accuracy(g, params, data, table, rows, targets: np.ndarray) -> float:
+    """How often the policy's object pointers pick the spec's objects (A, B), over the
+    first 32 valid steps of each episode and the pointers with a target; nan: none."""
+    policy = nnx.merge(g, params)
+    f = {k: data[k][rows, :SLICE] for k in POLICY_OBS}
+    f["rgb"] = f["rgb"].astype(np.float32) / 255.0
+    f["depth"] = f["depth"].astype(np.float32)
+    obs = PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
+    _, logits = jax.jit(
+        lambda o, t, m: policy.encode_sequence(o, t, m, Gates.make(), pointers=True)
+    )(obs, table.tokens[rows], table.mask[rows])
+    pick = np.asarray(jnp.argmax(logits, axis=-1))  # [N, T, 2]
+    tgt = targets[rows][:, None, :]
+    has = (tgt >= 0) & (data["valid"][rows, :SLICE] > 0)[..., None]
+    return float((pick == tgt)[has].mean()) if has.any() else float("nan")
+
+
 def by_slice(err: np.ndarray, valid: np.ndarray) -> list[float]:
     """Mean of err [N, T] over the valid steps of each SLICE-step slice."""
     t_all = err.shape[1]
@@ -127,6 +144,7 @@ def main(argv: list[str] | None = None) -> None:
     first = valid * (np.arange(valid.shape[1]) < 4)
     r2_first, r2_all = r2(p_full, acts, first), r2(p_full, acts, valid)
     print("full", full, "window", win, flush=True)
+    ptr = pointer_accuracy(g, params, data, table, rows, demos.target_objects(meta))
     # inputs taken away from the trained policy: what its fit relies on
     nxt = np.roll(np.arange(len(meta["instructions"])), -1)  # each episode: the next one's
     other = agent.Instructions(table.tokens[nxt], table.mask[nxt], table.goal[nxt])
@@ -187,6 +205,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, a, b, mse in ablations:
         md.append(f"| {name} | {a[0]:.2f}, {a[1]:.2f} | {b[0]:.2f}, {b[1]:.2f} | {mse:.4f} |")
     md.append("")
+    md.append(f"- object pointers on the spec's objects (A, B), first {SLICE} steps: "
+              f"{100 * ptr:.1f} % correct\n")  # fmt: skip
     md.append("| replay of the same layouts | episodes | success % [95 %] |")
     md.append("|---|---|---|")
     md.append(f"| expert (the demonstrations) | {len(rows)} | {fmt_rate(exp)} |")
