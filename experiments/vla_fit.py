@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> None:
     first = valid * (np.arange(valid.shape[1]) < 4)
     r2_first, r2_all = r2(p_full, acts, first), r2(p_full, acts, valid)
     print("full", full, "window", win, flush=True)
-    ptr = pointer_accuracy(g, params, data, table, rows, demos.target_objects(meta))
+    ptr = pointer_accuracy(g, params, data, table, rows, data["target_objects"])
     # inputs taken away from the trained policy: what its fit relies on
     nxt = np.roll(np.arange(len(meta["instructions"])), -1)  # each episode: the next one's
     other = agent.Instructions(table.tokens[nxt], table.mask[nxt], table.goal[nxt])

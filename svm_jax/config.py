@@ -357,9 +357,9 @@ class TrainConfig:
     """Weight of the Gaussian NLL that fits log-std (mean detached; 0 = MSE only)."""
     bc_pointer_weight: float = 1.0
     """Weight of the object pointers' cross-entropy against the task's objects A and B
-    (``pretrain.pointer_loss``; 0 = none). Without it the tiny policy's fit did not
+    (``pretrain.pointer_loss``; 0 = none). Before the pointers the policy's fit did not
     change when each episode got another's instruction: it never learned which object
-    the instruction names (``experiments/vla_fit.py``, BUILD_NOTES)."""
+    the instruction names (``experiments/vla_fit.py``, BUILD_NOTES, Training)."""
     dagger_rounds: int = 0
     """DAgger rounds after pretraining (Ross et al. 2011; 0 skips the phase, as the paper
     has none): each rolls the policy and the expert out beta-mixed on the "dagger" task

@@ -36,7 +36,8 @@ class DemoArrays(NamedTuple):
     """Demonstrations on device. obs fields [N, T, ...] (rgb uint8, depth float16 as stored);
     actions [N, T, 7]; valid [N, T]; text tokens [N, L, d], mask [N, L]; weight [N]
     (1 for the successful episodes, the ones trained on); norm: their normalisation
-    statistics (``normalize.statistics``, as arrays), which every init starts from."""
+    statistics (``normalize.statistics``, as arrays), which every init starts from;
+    objects [N, 2]: the pointers' targets (``demos.target_objects``, -1: none)."""
 
     obs: PolicyObs
     actions: jax.Array
@@ -45,6 +46,7 @@ class DemoArrays(NamedTuple):
     text_mask: jax.Array
     weight: jax.Array
     norm: dict
+    objects: jax.Array
 
 
 def device_demos(data: dict[str, np.ndarray], table: Any) -> DemoArrays:
@@ -52,10 +54,12 @@ def device_demos(data: dict[str, np.ndarray], table: Any) -> DemoArrays:
     if not np.any(data["success"] > 0):
         raise ValueError("demonstrations: no successful episode to train on")
     obs = PolicyObs(*(jnp.asarray(data[k]) for k in POLICY_OBS))
+    objects = data.get("target_objects", np.full((len(data["success"]), 2), -1))
     return DemoArrays(obs, jnp.asarray(data["actions"], jnp.float32),
                       jnp.asarray(data["valid"], jnp.float32), jnp.asarray(table.tokens),
                       jnp.asarray(table.mask), jnp.asarray(data["success"] > 0, jnp.float32),
-                      normalize.as_arrays(normalize.statistics(data)))  # fmt: skip
+                      normalize.as_arrays(normalize.statistics(data)),
+                      jnp.asarray(objects, jnp.int32))  # fmt: skip
 
 
 def sample_batch(demos: DemoArrays, key: jax.Array, batch: int, window: int) -> pretrain.BCBatch:
@@ -73,7 +77,7 @@ def sample_batch(demos: DemoArrays, key: jax.Array, batch: int, window: int) -> 
     obs = {k: take(getattr(demos.obs, k)).astype(jnp.float32) for k in POLICY_OBS}
     obs["rgb"] = obs["rgb"] / 255.0
     return pretrain.BCBatch(PolicyObs(**obs), take(demos.actions), take(demos.valid),
-                            demos.text_tokens[e], demos.text_mask[e])  # fmt: skip
+                            demos.text_tokens[e], demos.text_mask[e], demos.objects[e])  # fmt: skip
 
 
 def graphdef_of(cfg: Config) -> nnx.GraphDef:
@@ -101,7 +105,7 @@ def make_pretrain(cfg: Config, graphdef: nnx.GraphDef, steps: int | None = None)
             params, opt = carry
             batch = sample_batch(demos, jax.random.fold_in(k_batch, i), t.bc_batch, t.bc_window)
             params, opt, m = pretrain.bc_update(
-                graphdef, tx, params, opt, batch, gates, t.bc_nll_weight
+                graphdef, tx, params, opt, batch, gates, t.bc_nll_weight, t.bc_pointer_weight
             )
             return (params, opt), m
 

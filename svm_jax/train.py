@@ -381,7 +381,6 @@ def _demo_tables(run: Run, text):
     from svm_jax.data import demos
 
     data, meta = demos.load(run.root / "demos")
-    data["target_objects"] = demos.target_objects(meta)
     table = instruction_table(text, meta["instructions"], run.cfg.text.max_len)
     return data, table
 
@@ -513,7 +512,6 @@ def _aggregate(run: Run, rounds: int):
     parts, texts, among, n = [], [], [], 0
     for i, d in enumerate(dirs):
         data, meta = demos.load(d)
-        data["target_objects"] = demos.target_objects(meta)
         rows = np.flatnonzero(data["success"] > 0) if i == 0 else np.arange(len(data["success"]))
         parts.append(data)
         texts += meta["instructions"]

@@ -164,7 +164,9 @@ def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
             raise FileNotFoundError(f"demonstrations: {p / f} does not exist")
     with np.load(p / "episodes.npz") as z:
         data = {k: z[k] for k in z.files}
-    return data, json.loads((p / "meta.json").read_text())
+    meta = json.loads((p / "meta.json").read_text())
+    data["target_objects"] = target_objects(meta)  # derived from the specs, not stored
+    return data, meta
 
 
 POINTED = ("place_offset", "stack", "inside", "push")

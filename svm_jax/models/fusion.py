@@ -17,8 +17,9 @@ The step input x_t pools H with the paper's modality-specific gates:
 * instruction-guided object pointers: two queries from the pooled instruction (the
   object the task moves, A, and its reference, B) score the object tokens of H, and
   each pools them by its softmax over the present objects (which objects the
-  instruction names; ``StepInput.pointer_logits`` are what pretraining supervises,
-  ``pretrain.bc_loss``);
+  instruction names; the logits ``StepInput`` returns are what pretraining
+  supervises, ``pretrain.pointer_loss``), and each also pools the named objects' own
+  hand features past the fusion;
 * instruction-guided visual pooling: a learned query, shifted by that pooled
   instruction, attends over H; spatial tokens (depth, boxes, poses) get their
   softmax weight multiplied by alpha_geo (a learned scalar, > 0, initialised
@@ -43,7 +44,6 @@ from svm_jax.models.layers import MLP, MultiHeadAttention, zero_masked
 
 TOKEN_KINDS = ("rgb", "depth", "object", "pair")
 """The kinds of fused token, in order (``Fusion.tokens``' kinds index it)."""
-OBJECT = TOKEN_KINDS.index("object")
 POINTERS = 2
 """Object pointers of the step input: the object a task moves (A) and its reference (B)."""
 

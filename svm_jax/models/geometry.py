@@ -2,10 +2,10 @@
 
 Boxes B [K, 4] become K box tokens, each with its object's pose relative to the hand
 P_hand [K, 4] (the pairwise pose with the hand as the first body, ``hand_features``);
-relative poses
-P [K, K, 4] become K*K pair tokens. Objects are slots, so each box token also gets a learned slot embedding
-and pair (i, j) gets slot_i + slot_j (through separate row/column tables), which
-lets the fusion attention link a relation to its two objects.
+relative poses P [K, K, 4] become K*K pair tokens. Objects are slots, so each box
+token also gets a learned slot embedding and pair (i, j) gets slot_i + slot_j
+(through separate row/column tables), which lets the fusion attention link a relation
+to its two objects.
 
 Masks: box token k is valid iff box_mask[k]; pair (i, j) is valid iff both objects
 are and i != j (the diagonal is the trivial self-relation). Invalid tokens are
