@@ -54,7 +54,11 @@ def test_demos_round_trip_through_disk_and_loader(run, tmp_path):
     env, data = run
     demos.save(tmp_path, data, env, {"split": "seen"})
     loaded, meta = demos.load(tmp_path)
-    assert set(loaded) == set(data)
+    # every stored field comes back; the pointers' targets are derived from the specs
+    assert set(loaded) == set(data) | {"target_objects"}
+    for row, spec in zip(loaded["target_objects"], meta["specs"], strict=True):
+        pointed = spec["family"] in demos.POINTED
+        assert list(row) == (spec["objects"][:2] if pointed else [-1, -1]), spec
     np.testing.assert_array_equal(loaded["actions"], data["actions"])
     assert len(meta["instructions"]) == EPISODES and len(meta["specs"]) == EPISODES
     assert all(f in FAMILIES for f in meta["families"])
