@@ -26,7 +26,8 @@
 #      reuses the first one's demonstrations. Its eval table and summaries go to $OUT.
 #      The instruction encoder is the T5-style one unless TEXT= is set: the wheel that ships
 #      all-MiniLM-L6-v2 (83 MB) does not fit a 64 MiB transfer to the device beside .whl
-#      and .assets; where it is installed, TEXT=" " runs the default encoder
+#      and .assets; where it is installed, TEXT=" " runs the default encoder. FAMILIES=push
+#      (env.families) trains and evaluates those task families only
 # The device machine (Python 3.12, jax preinstalled, no network) needs two carried folders,
 # made here once and excluded from git (.git/info/exclude):
 #   .whl/    pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl \
@@ -89,12 +90,12 @@ if [ "$part" = 7 ]; then
     args="--run $r --train.demo_episodes 256 --train.demo_batch 128 --train.bc_steps ${STEPS:-3000} \
       --train.bc_batch 32 --train.bc_window 0 --train.ckpt_every 500 --train.log_every 100 \
       --train.cotrl_steps 0 --train.eval_episodes 64 --train.eval_batch 64 --model.action_chunk $c \
-      ${TEXT:---text.encoder t5}"
+      ${TEXT:---text.encoder t5} ${FAMILIES:+--env.families $FAMILIES}"
     [ -n "$other" ] && args="$args --demos $(dirname $other)/demos"
   fi
   run ${LIMIT:-570} python3 -m svm_jax.train $args
+  # the phases' seconds are in tiny_run.md's table
   mkdir -p "$OUT/$r" && cp $r/config.json $r/metrics.jsonl $r/eval.* "$OUT/$r/" 2>/dev/null
-  for f in $r/phases/*.json; do cp "$f" "$OUT/$r/phase_$(basename $f)"; done 2>/dev/null
   [ -f $r/phases/eval.json ] && python3 experiments/tiny_run.py --run $r --out "$OUT/$r/tiny_run.md" \
     --note "bash experiments/gpu_batch.sh 7, CHUNK=$c"
 fi
