@@ -213,12 +213,14 @@ def main(argv: list[str] | None = None) -> None:
     md.append(f"| policy, closed loop | {len(rows)} | {fmt_rate(pol)} |")
     if new:
         md.append("")
-        md.append("| new layouts (the eval bank's seen split) | episodes | success % [95 %] |")
-        md.append("|---|---|---|")
+        md.append("| new layouts (the eval bank's seen split) | episodes | success % [95 %] "
+                  "| spatial error cm: median [25 %, 75 %] |")  # fmt: skip
+        md.append("|---|---|---|---|")
         for name in ("policy", "expert", "random"):
-            md.append(
-                f"| {name} | {len(new[name]['success'])} | {fmt_rate(new[name]['success'])} |"
-            )
+            r = new[name]
+            q = np.percentile(r["spatial_error_cm"], [50, 25, 75])
+            md.append(f"| {name} | {len(r['success'])} | {fmt_rate(r['success'])} "
+                      f"| {q[0]:.1f} [{q[1]:.1f}, {q[2]:.1f}] |")  # fmt: skip
     text_md = "\n".join(md) + "\n"
     print(text_md)
     if args.out:
