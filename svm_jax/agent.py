@@ -63,17 +63,15 @@ def policy_actor(
     params: nnx.State,
     table: Instructions,
     gates: Gates | None = None,
-    stochastic: bool = False,
 ) -> tuple[rollout.ActFn, Any]:
     """The policy in its recurrent mode (Mamba state / KV cache carried, O(1) per step).
 
-    Deterministic actors take the Gaussian mean; ``stochastic`` samples N(mean, std).
-    With ``model.action_chunk`` H > 1 the mean is the temporal ensemble of the last H
+    The actor takes the Gaussian mean (CoT-RL samples around it, ``cotrl.beam``). With ``model.action_chunk`` H > 1 the mean is the temporal ensemble of the last H
     chunks' predictions for the step (``ensemble_step``).
     The carry is ((params, table, gates), decoder carry [1, ...], previous action [7],
     the ensemble's buffers (``ensemble_carry``; empty when H = 1)):
     parameters and the instruction table are inputs of the compiled rollout, not
-    constants, and the act function is one per (graphdef, stochastic), so another
+    constants, and the act function is one per graphdef, so another
     checkpoint (a pooled seed) or another bank's table reuses the compiled program.
     """
     gates = Gates.make() if gates is None else gates
@@ -84,7 +82,7 @@ def policy_actor(
         jnp.zeros((7,), jnp.float32),
         ensemble_carry(policy.heads.horizon, policy.heads.action_dim),
     )
-    return _policy_act(graphdef, stochastic), carry0
+    return _policy_act(graphdef), carry0
 
 
 def ensemble_carry(h: int, action_dim: int = 7) -> tuple:
@@ -116,8 +114,9 @@ def ensemble_step(pred: jax.Array, carry: tuple, m: float) -> tuple[jax.Array, t
 
 
 @functools.cache
-def _policy_act(graphdef: nnx.GraphDef, stochastic: bool) -> rollout.ActFn:
+def _policy_act(graphdef: nnx.GraphDef) -> rollout.ActFn:
     def act(state, carry, key):
+        del key  # deterministic
         (params, table, gates), dec, prev, ens = carry
         policy = nnx.merge(graphdef, params)
         i = state.info["ep"].index
@@ -128,8 +127,6 @@ def _policy_act(graphdef: nnx.GraphDef, stochastic: bool) -> rollout.ActFn:
         if out.chunk is not None:
             pred = jnp.concatenate([out.mean, out.chunk[0]], axis=0)  # [H, 7]
             a, ens = ensemble_step(pred, ens, policy.heads.ensemble)
-        if stochastic:
-            a = a + jnp.exp(out.log_std[0]) * jax.random.normal(key, a.shape, a.dtype)
         a = jnp.clip(a, -1.0, 1.0)
         return a, ((params, table, gates), dec, a, ens)
 

@@ -295,12 +295,6 @@ class Policy(nnx.Module):
         carry, y = self.decoder.step(carry, x)
         return carry, self._out(y)
 
-    def reset_carry(self, carry: Any, done: jax.Array) -> Any:
-        """Rows with done [B] = True get a fresh carry (episode boundaries inside a batch)."""
-        fresh = self.init_carry(done.shape[0])
-        pick = lambda f, c: jnp.where(done.reshape(-1, *([1] * (c.ndim - 1))), f, c)
-        return jax.tree.map(pick, fresh, carry)
-
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Policy:
     """The policy for a full Config (env sizes, text width and ModelConfig)."""
