@@ -16,6 +16,7 @@ trains on 32-step windows (a window's decoder state starts at zero), which is
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -29,7 +30,7 @@ from svm_jax import sharding
 from svm_jax.config import Config
 from svm_jax.models.fusion import Gates
 from svm_jax.models.normalize import decay_mask
-from svm_jax.models.policy import POLICY_OBS, PolicyObs, gaussian_log_prob
+from svm_jax.models.policy import POLICY_OBS, PolicyObs
 
 
 class BCBatch(NamedTuple):
@@ -79,11 +80,13 @@ def bc_loss(
     x, logits = policy.encode_sequence(
         batch.obs, batch.text_tokens, batch.text_mask, gates, prev, pointers=True
     )
-    out = policy.forward_sequence(x)
+    y = policy.decoder(x)
+    out = policy._out(y)
     v = batch.valid
     n = jnp.maximum(v.sum(), 1.0)
     mse = jnp.sum(v[..., None] * (out.mean - a) ** 2) / (n * a.shape[-1])
-    nll = -jnp.sum(v * gaussian_log_prob(jax.lax.stop_gradient(out.mean), out.log_std, a))
+    log_std = policy._out(jax.lax.stop_gradient(y)).log_std  # the NLL trains the head only
+    nll = jnp.sum(v[..., None] * bounded_nll(jax.lax.stop_gradient(out.mean), log_std, a))
     nll = nll / (n * a.shape[-1])
     loss = mse + nll_weight * nll
     metrics = {"mse": mse, "nll": nll}
@@ -98,6 +101,25 @@ def bc_loss(
         loss = loss + chunk_mse
         metrics["chunk_mse"] = chunk_mse
     return loss, {"loss": loss, **metrics}
+
+
+NLL_Z_MAX = 10.0
+"""``bounded_nll`` clips the standardised residual here (10 standard deviations)."""
+
+
+def bounded_nll(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.Array:
+    """Per-component Gaussian NLL [..., A] with the standardised residual clipped at
+    +-``NLL_Z_MAX``: its gradient in log-std is bounded, where the exact one grows as z^2.
+
+    An action component the demonstrations never vary (push never turns the hand) has a
+    normalisation std of ``normalize.STD_FLOOR`` (0.001), so its log-std sits near the
+    floor: 1e-5 in action units. A label off that constant (a DAgger state, where the
+    expert turns or opens) then has z ~ 1e4 and the exact NLL ~ 1e8, whose gradient,
+    after global-norm clipping, leaves nothing of the MSE's: DAgger's refit measured
+    NLL 7.8e7 and the pointers' accuracy falling from 1.0 to 0.70 in 10 steps.
+    """
+    z = jnp.clip((action - mean) * jnp.exp(-log_std), -NLL_Z_MAX, NLL_Z_MAX)
+    return 0.5 * z**2 + log_std + 0.5 * math.log(2 * math.pi)
 
 
 def pointer_loss(

@@ -154,3 +154,30 @@ def test_hand_features_resolve_the_near_field_and_wrap_the_yaw():
     )  # fmt: skip
     np.testing.assert_allclose(f, ref, atol=1e-6)
     assert f[1, 4] > 0.09  # 2 mm is a tenth of the near field's range, 1 % of the linear one
+
+
+def test_the_bc_nll_is_the_gaussian_one_inside_its_bound_and_trains_the_log_std_head_only():
+    r = np.random.default_rng(0)
+    mean, log_std = r.normal(size=(4, 7)), r.uniform(-3, 0, (4, 7))
+    action = mean + r.normal(size=(4, 7)) * np.exp(log_std)  # |z| < 10
+    want = 0.5 * ((action - mean) / np.exp(log_std)) ** 2 + log_std + 0.5 * np.log(2 * np.pi)
+    got = pretrain.bounded_nll(*(jnp.asarray(x, jnp.float32) for x in (mean, log_std, action)))
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # a label 1e4 standard deviations off (DAgger on a component the demonstrations never
+    # vary): the gradient in log-std stays bounded by its clip, where the exact one is 1e8
+    far = jax.grad(lambda s: pretrain.bounded_nll(jnp.zeros(()), s, jnp.ones(())))(jnp.log(1e-4))
+    assert abs(float(far)) <= 1.0 + 1e-6
+
+    g, params = nnx.split(build(CFG, fast_rngs(0)))
+    b, t = 2, 3
+    obs = random_obs(1, CFG, (b, t), n_present=2)
+    tokens, mask = random_text(1, CFG, b)
+    acts = jnp.asarray(r.uniform(-1, 1, (b, t, 7)), jnp.float32)
+    batch = pretrain.BCBatch(obs, acts, jnp.ones((b, t)), tokens, mask)
+    mse_w = lambda w: lambda p: pretrain.bc_loss(g, p, batch, Gates.make(), w)[0]
+    grad_nll = jax.tree.map(
+        lambda x, y: x - y, jax.grad(mse_w(1.0))(params), jax.grad(mse_w(0.0))(params)
+    )  # the NLL's own gradient
+    flat = nnx.to_flat_state(grad_nll)
+    moved = {".".join(map(str, k)) for k, v in flat if float(jnp.abs(v[...]).max()) > 0}
+    assert moved and all(k.startswith("heads.log_std") for k in moved), sorted(moved)
