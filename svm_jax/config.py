@@ -374,9 +374,10 @@ class TrainConfig:
     """Pretraining steps of the refit after each DAgger round (its optimizer continued)."""
     cotrl_steps: int = 4
     """CoT-RL train steps (0 skips the phase)."""
-    eval_episodes: int = 16
-    """Episodes per split in the run's final evaluation."""
-    eval_batch: int = 16
+    eval_episodes: int = 64
+    """Episodes per split in the run's final evaluation (64: a Wilson interval of at most
+    +-12 points, narrow enough to tell a policy at 15 % from random's 0-2 %)."""
+    eval_batch: int = 32
     ckpt_every: int = 50
     """Checkpoint interval in steps of the current phase (resume loses at most this many)."""
     log_every: int = 10
