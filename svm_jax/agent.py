@@ -66,8 +66,9 @@ def policy_actor(
 ) -> tuple[rollout.ActFn, Any]:
     """The policy in its recurrent mode (Mamba state / KV cache carried, O(1) per step).
 
-    The actor takes the Gaussian mean (CoT-RL samples around it, ``cotrl.beam``). With ``model.action_chunk`` H > 1 the mean is the temporal ensemble of the last H
-    chunks' predictions for the step (``ensemble_step``).
+    The actor takes the Gaussian mean (CoT-RL samples around it, ``cotrl.beam``). With
+    ``model.action_chunk`` H > 1 the mean is the temporal ensemble of the last H chunks'
+    predictions for the step (``ensemble_step``).
     The carry is ((params, table, gates), decoder carry [1, ...], previous action [7],
     the ensemble's buffers (``ensemble_carry``; empty when H = 1)):
     parameters and the instruction table are inputs of the compiled rollout, not

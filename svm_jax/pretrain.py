@@ -115,8 +115,8 @@ def bounded_nll(mean: jax.Array, log_std: jax.Array, action: jax.Array) -> jax.A
     normalisation std of ``normalize.STD_FLOOR`` (0.001), so its log-std sits near the
     floor: 1e-5 in action units. A label off that constant (a DAgger state, where the
     expert turns or opens) then has z ~ 1e4 and the exact NLL ~ 1e8, whose gradient,
-    after global-norm clipping, leaves nothing of the MSE's: DAgger's refit measured
-    NLL 7.8e7 and the pointers' accuracy falling from 1.0 to 0.70 in 10 steps.
+    after global-norm clipping, leaves nothing of the MSE's: DAgger's first refit
+    steps measured NLL 7.8e7 and a gradient norm of 1.2e8 (1.6 and 8.2 with this bound).
     """
     z = jnp.clip((action - mean) * jnp.exp(-log_std), -NLL_Z_MAX, NLL_Z_MAX)
     return 0.5 * z**2 + log_std + 0.5 * math.log(2 * math.pi)
