@@ -32,6 +32,7 @@ import argparse
 import csv
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -43,7 +44,7 @@ set_mjx_cpu_flags()  # before jax is imported
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from svm_jax import compile_stats  # noqa: E402
+from svm_jax import compile_stats, report  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.report import fmt, fmt_rate  # noqa: E402
@@ -179,15 +180,18 @@ def handwritten(ev: Evaluator, path: str) -> list[dict]:
 # --------------------------------------------------------------------------- tables
 
 
-def write_table(stem: Path, title: str, rows: list[dict], columns: list[str] | None = None) -> str:
-    """rows -> ``stem``.md and ``stem``.csv; returns the markdown."""
+def write_table(
+    stem: Path, title: str, rows: list[dict], columns: list[str] | None = None, header: str = ""
+) -> str:
+    """rows -> ``stem``.md (after ``header``, a ``report.header``) and ``stem``.csv;
+    returns the table's markdown (without the header)."""
     columns = columns or [k for k in rows[0] if k != "success"]
     md = [f"### {title}", "", "| " + " | ".join(columns) + " |",
           "|" + "---|" * len(columns)]  # fmt: skip
     md += ["| " + " | ".join(str(r.get(c, "")) for c in columns) + " |" for r in rows]
     text = "\n".join(md) + "\n"
     stem.parent.mkdir(parents=True, exist_ok=True)
-    Path(f"{stem}.md").write_text(text)
+    Path(f"{stem}.md").write_text(header + text)
     with open(f"{stem}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
         w.writeheader()
@@ -331,9 +335,10 @@ def main(argv: list[str] | None = None) -> None:
     ev = Evaluator(cfg, text, policies, args.episodes or cfg.train.eval_episodes)
     out = root / "eval"
     t0 = time.time()
-    md = [
-        f"# Evaluation of {root} ({ev.episodes} episodes per condition, {len(policies)} run(s))\n"
-    ]
+    heading = f"Evaluation of {root} ({ev.episodes} episodes per condition, {len(policies)} run(s))"
+    argv = sys.argv[1:] if argv is None else argv
+    head = report.header(heading, cfg.name, ["-m", "svm_jax.evaluate", *argv])
+    md = [head]
     if args.instructions:
         from svm_jax.env.handwritten import TaskFileError
 
@@ -341,7 +346,7 @@ def main(argv: list[str] | None = None) -> None:
             rows = handwritten(ev, args.instructions)
         except TaskFileError as e:
             raise SystemExit(f"evaluate: {e}") from None
-        print(write_table(out / "instructions", "Hand-written instructions", rows))
+        print(write_table(out / "instructions", "Hand-written instructions", rows, header=head))
         return
     tables = {"1": ("Table 1: success rate (%) and spatial error (cm)", lambda: table1(ev)),
               "4": ("Table 4: robustness (success %)", lambda: table4(ev)),
@@ -354,7 +359,7 @@ def main(argv: list[str] | None = None) -> None:
         title, fn = tables[t]
         t1 = time.time()
         with compile_stats.Clock() as clock:
-            text_md = write_table(out / f"table{t}", title, fn())
+            text_md = write_table(out / f"table{t}", title, fn(), header=head)
         timings[f"table{t}"] = {"seconds": round(time.time() - t1, 1)} | clock.result()
         print(text_md, flush=True)
         print(f"[table {t}] " + json.dumps(timings[f"table{t}"]), flush=True)

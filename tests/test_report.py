@@ -1,8 +1,10 @@
-"""svm_jax.report: Wilson intervals for success rates, Student-t for means, against scipy."""
+"""svm_jax.report: Wilson intervals for success rates, Student-t for means, against scipy;
+the generated provenance header of result files."""
 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -66,3 +68,17 @@ def test_eval_row_of_no_success_shows_a_nonzero_upper_bound():
     assert row["success_pct"] == "0.0 [0.0, 19.4]"
     assert row["spatial_error_cm"] == report.fmt(res["spatial_error_cm"])
     assert row["subtasks_pct"].endswith("± 0.0")  # a mean of fractions: mean ± t
+
+
+def test_evaluate_tables_start_with_a_generated_header(tmp_path):
+    from svm_jax.evaluate import write_table
+
+    head = report.header("Evaluation of runs/x", "tiny", ["-m", "svm_jax.evaluate", "--run", "x y"])
+    rows = [{"policy": "policy", "success %": "12.5 [3.5, 36.0]", "success": 0.125}]
+    table = write_table(tmp_path / "table1", "Table 1", rows, header=head)
+    text = (tmp_path / "table1.md").read_text()
+    assert text == head + table and table.startswith("### Table 1")
+    assert "- command: `python -m svm_jax.evaluate --run 'x y'`" in text
+    assert re.search(r"- commit: ([0-9a-f]{40}(\+dirty)?|unknown)", text)
+    assert re.search(r"- date: \d{4}-\d\d-\d\d \d\d:\d\d UTC", text)
+    assert (tmp_path / "table1.csv").read_text().splitlines()[0] == "policy,success %"

@@ -182,6 +182,8 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
     assert {x["decoder"].split()[0] for x in t3} == {"mamba", "transformer"}
     assert all(float(x["ms per step"]) > 0 for x in t3)
     assert "Table 4" in (run / "eval" / "tables.md").read_text()
+    for f in ("tables.md", "table1.md"):  # generated provenance heads each result file
+        assert "- command: `python -m svm_jax.evaluate --run" in (run / "eval" / f).read_text()
 
 
 def test_dagger_settings_are_validated_naming_the_field():
