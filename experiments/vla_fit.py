@@ -51,7 +51,8 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
-from svm_jax.models.policy import POLICY_OBS, PolicyObs  # noqa: E402
+from svm_jax.models.policy import POLICY_OBS  # noqa: E402
+from svm_jax.pretrain import stored_obs  # noqa: E402
 from svm_jax.report import fmt_rate  # noqa: E402
 from svm_jax.runs import load_policy, load_text  # noqa: E402
 
@@ -73,12 +74,9 @@ def teacher_forced(g, params, data, table, rows, window: int, gates=None) -> np.
     out = np.zeros((len(rows), t_all, 7), np.float32)
     for s in range(0, t_all, w):
         sl = slice(s, min(s + w, t_all))
-        f = {k: data[k][rows, sl] for k in POLICY_OBS}
-        f["rgb"] = f["rgb"].astype(np.float32) / 255.0
-        f["depth"] = f["depth"].astype(np.float32)
         n = sl.stop - sl.start
         pad = lambda a, n=n: np.pad(a, [(0, 0), (0, w - n)] + [(0, 0)] * (a.ndim - 2))
-        obs = PolicyObs(*(jnp.asarray(pad(f[k]), jnp.float32) for k in POLICY_OBS))
+        obs = stored_obs({k: pad(data[k][rows, sl]) for k in POLICY_OBS})
         out[:, sl] = np.asarray(pred(obs, table.tokens[rows], table.mask[rows], gates))[:, :n]
     return out
 
@@ -87,10 +85,7 @@ def pointer_accuracy(g, params, data, table, rows, targets: np.ndarray) -> float
     """How often the policy's object pointers pick the spec's objects (A, B), over the
     first 32 valid steps of each episode and the pointers with a target; nan: none."""
     policy = nnx.merge(g, params)
-    f = {k: data[k][rows, :SLICE] for k in POLICY_OBS}
-    f["rgb"] = f["rgb"].astype(np.float32) / 255.0
-    f["depth"] = f["depth"].astype(np.float32)
-    obs = PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
+    obs = stored_obs({k: data[k][rows, :SLICE] for k in POLICY_OBS})
     _, logits = jax.jit(
         lambda o, t, m: policy.encode_sequence(o, t, m, Gates.make(), pointers=True)
     )(obs, table.tokens[rows], table.mask[rows])

@@ -354,7 +354,8 @@ class TrainConfig:
     """Control steps per training window (0 = the whole episode, so the decoder state starts at t = 0)."""
     bc_lr: float = 1e-3
     bc_nll_weight: float = 0.1
-    """Weight of the Gaussian NLL that fits log-std (mean detached; 0 = MSE only)."""
+    """Weight of the Gaussian NLL that fits log-std (``pretrain.bounded_nll``: it trains the
+    log-std head alone, residuals clipped at 10 std; 0 = MSE only)."""
     bc_pointer_weight: float = 1.0
     """Weight of the object pointers' cross-entropy against the task's objects A and B
     (``pretrain.pointer_loss``; 0 = none). Before the pointers the policy's fit did not

@@ -46,16 +46,21 @@ class BCBatch(NamedTuple):
     objects: jax.Array | None = None
 
 
+def stored_obs(fields: dict[str, np.ndarray]) -> PolicyObs:
+    """The policy's observation from demonstration arrays as stored (``demos.load``):
+    rgb uint8 -> [0, 1], depth float16 -> float32, every field a float32 device array."""
+    f = {k: fields[k] for k in POLICY_OBS}
+    f["rgb"] = f["rgb"].astype(np.float32) / 255.0
+    return PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
+
+
 def to_batch(host: dict[str, np.ndarray], text_tokens: jax.Array, text_mask: jax.Array) -> BCBatch:
     """A ``svm_jax.data.demos.batches`` dict -> BCBatch (rgb uint8 -> [0, 1], depth -> float32).
 
     ``text_tokens`` / ``text_mask`` are the tables over the demonstration's episodes,
     indexed by ``host["episode"]``.
     """
-    f = {k: host[k] for k in POLICY_OBS}
-    f["rgb"] = host["rgb"].astype(np.float32) / 255.0
-    f["depth"] = host["depth"].astype(np.float32)
-    obs = PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
+    obs = stored_obs(host)
     e = jnp.asarray(host["episode"])
     objects = host.get("target_objects")
     return BCBatch(
@@ -81,11 +86,11 @@ def bc_loss(
         batch.obs, batch.text_tokens, batch.text_mask, gates, prev, pointers=True
     )
     y = policy.decoder(x)
-    out = policy._out(y)
+    out = policy.heads_out(y)
     v = batch.valid
     n = jnp.maximum(v.sum(), 1.0)
     mse = jnp.sum(v[..., None] * (out.mean - a) ** 2) / (n * a.shape[-1])
-    log_std = policy._out(jax.lax.stop_gradient(y)).log_std  # the NLL trains the head only
+    log_std = policy.heads_out(jax.lax.stop_gradient(y)).log_std  # the NLL trains the head only
     nll = jnp.sum(v[..., None] * bounded_nll(jax.lax.stop_gradient(out.mean), log_std, a))
     nll = nll / (n * a.shape[-1])
     loss = mse + nll_weight * nll

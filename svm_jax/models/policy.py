@@ -192,8 +192,9 @@ class Policy(nnx.Module):
         )  # fmt: skip
         self.norm = Normalizer(PROPRIO_DIM, m.action_dim)  # identity until pretraining sets it
 
-    def _out(self, y: jax.Array) -> PolicyOut:
-        """Heads in action units (``norm``'s action statistics)."""
+    def heads_out(self, y: jax.Array) -> PolicyOut:
+        """The heads on decoder outputs y [..., d], in action units (``norm``'s action
+        statistics)."""
         out = self.heads(y)
         mean, log_std, chunk = self.norm.actions_out(out.mean, out.log_std, out.chunk)
         return out._replace(mean=mean, log_std=log_std, chunk=chunk)
@@ -284,7 +285,7 @@ class Policy(nnx.Module):
 
     def forward_sequence(self, x: jax.Array) -> PolicyOut:
         """Parallel decoder (training). x: [B, T, d] -> mean, log_std [B, T, 7]; value [B, T]."""
-        return self._out(self.decoder(x))
+        return self.heads_out(self.decoder(x))
 
     def init_carry(self, batch: int) -> Any:
         """Empty decoder state for closed-loop control (Mamba states or KV cache)."""
@@ -293,7 +294,7 @@ class Policy(nnx.Module):
     def step(self, carry: Any, x: jax.Array) -> tuple[Any, PolicyOut]:
         """One control step (recurrent Mamba / KV cache). x: [B, d] -> (carry, PolicyOut [B])."""
         carry, y = self.decoder.step(carry, x)
-        return carry, self._out(y)
+        return carry, self.heads_out(y)
 
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Policy:
