@@ -340,6 +340,11 @@ class TrainConfig:
     """Expert episodes generated on the seen split (failed ones are kept, not trained on)."""
     demo_batch: int = 16
     """Worlds per batched expert rollout."""
+    demo_noise: float = 0.0
+    """DART (Laskey et al. 2017): std of Gaussian noise added to the expert's executed motion
+    components (action units; 1 = 2 cm or 0.1 rad) while the clean action is recorded, so
+    the demonstrations hold the expert's corrections from states just off its path (the
+    expert is a function of the state: its label there is the one it would act on)."""
     phi_specs: int = 1024
     """Random task specs whose texts train phi (contrastive groups)."""
     phi_steps: int = 150

@@ -287,7 +287,8 @@ def phase_demos(run: Run, demos_from: str = "") -> dict:
         _kill_point("demos", i)
 
     data = demos.generate(env, t.demo_episodes, t.demo_batch, cfg.seed, cfg.env.episode_steps,
-                          progress=False, done_chunks=done, on_chunk=on_chunk)  # fmt: skip
+                          progress=False, done_chunks=done, on_chunk=on_chunk,
+                          action_noise=t.demo_noise)  # fmt: skip
     bar.close()
     demos.save(out, data, env, {"split": "seen", "preset": cfg.name, "seed": cfg.seed})
     shutil.rmtree(parts)

@@ -62,12 +62,15 @@ def expert_actor(env: tabletop.TabletopEnv) -> tuple[rollout.ActFn, jax.Array]:
 _ROLLOUTS: dict[tuple, Any] = {}
 
 
-def _compiled(env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_obs: bool):
-    """One jitted rollout per (env, actor function, steps, record_obs): calls with the same
-    actor and another initial carry reuse the compiled program."""
-    key = (id(env), id(act), steps, record_obs)
+def _compiled(
+    env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_obs: bool, noise: float = 0.0
+):
+    """One jitted rollout per (env, actor function, steps, record_obs, noise): calls with the
+    same actor and another initial carry reuse the compiled program."""
+    key = (id(env), id(act), steps, record_obs, noise)
     if key not in _ROLLOUTS:
-        _ROLLOUTS[key] = (env, act, jax.jit(rollout.make_rollout(env, act, steps, record_obs)))
+        roll = rollout.make_rollout(env, act, steps, record_obs, action_noise=noise)
+        _ROLLOUTS[key] = (env, act, jax.jit(roll))
     return _ROLLOUTS[key][2]
 
 
@@ -83,6 +86,7 @@ def generate(
     on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
     actor: tuple[rollout.ActFn, Any] | None = None,
     variant: tabletop.Variant | None = None,
+    action_noise: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Roll the expert (or ``actor``) out on ``episodes`` bank draws; numpy arrays as on disk.
 
@@ -90,10 +94,12 @@ def generate(
     are independent: ``done_chunks`` (saved by an earlier, interrupted call through
     ``on_chunk(i, arrays)``) are kept and generation goes on after them.
     ``variant`` (``env.condition(...)``'s) draws from another bank or noise with the
-    same compiled rollout; None = the env's own.
+    same compiled rollout; None = the env's own. ``action_noise`` > 0 executes the actor's
+    motions plus N(0, action_noise^2) and records its clean actions (DART,
+    ``rollout.make_rollout``).
     """
     act, carry0 = actor or expert_actor(env)
-    run = _compiled(env, act, steps, record_obs)
+    run = _compiled(env, act, steps, record_obs, float(action_noise))
     variant = env.variant if variant is None else variant  # always an input: one compile
     done_chunks = list(done_chunks or [])
     chunks: dict[str, list[np.ndarray]] = defaultdict(list)
