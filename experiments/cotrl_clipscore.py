@@ -39,11 +39,9 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
-from svm_jax.agent import instruction_table  # noqa: E402
-from svm_jax.cotrl import ppo, train_step  # noqa: E402
-from svm_jax.env import tabletop  # noqa: E402
+from svm_jax.cotrl import train_step  # noqa: E402
 from svm_jax.report import ci95  # noqa: E402
-from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
+from svm_jax.runs import cotrl_context, load_text  # noqa: E402
 
 CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
 """Training-step metrics recorded per step (the row's "train" curves)."""
@@ -73,13 +71,14 @@ def measure(
     cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
     cfg = config_lib.apply_overrides(cfg, overrides)
     text = load_text(run, cfg)
-    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed)
-    g, params0 = load_policy(run, cfg, phases=("pretrain",))
-    sg, sp = load_summarizer(run, cfg)
-    table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
-    tx = ppo.make_optimizer(cfg.cotrl)
-    step, score = train_step.make_steps(cfg, env, g, sg, text.phi_graphdef, tx)
+    ctx = cotrl_context(run, cfg, text, phases=("pretrain",))
+    params0, frozen, tx, step, score = (
+        ctx.params,
+        ctx.frozen,
+        ctx.tx,
+        ctx.train_step,
+        ctx.score_step,
+    )
     keys = [jax.random.fold_in(jax.random.key(12345), i) for i in range(eval_keys)]
 
     def key_scores(params):

@@ -1,7 +1,7 @@
 """Does a trained run's policy fit its demonstrations, and does it act on them?
 
     python experiments/vla_fit.py --run runs/tiny [--episodes 16] [--phase pretrain] [--new 32]
-        [--out experiments/results/vla_fit_tiny.md]
+        [--heldout 32] [--out experiments/results/vla_fit_tiny.md]
 
 Reads a run directory of ``python -m svm_jax.train`` (its config, demonstrations,
 frozen text side and a policy checkpoint) and measures, on the run's own successful
@@ -21,7 +21,9 @@ demonstrations:
 - closed-loop replay: the policy from the first ``--episodes`` demonstrations' own
   initial states (the "train" bank, the demonstrations' keys), success [Wilson 95 %]
   next to the expert's on the same layouts; with ``--new N``, the policy, the expert
-  and a random policy on N layouts of the "eval" bank (none a demonstration's).
+  and a random policy on N layouts of the "eval" bank (none a demonstration's);
+- with ``--heldout N``, the teacher-forced fit on N rendered expert episodes of the
+  "eval" bank: a fit much worse there than on the demonstrations is overfitting.
 
 Writes one markdown file with a generated provenance header.
 """
@@ -119,6 +121,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--episodes", type=int, default=16, help="demonstrations replayed")
     ap.add_argument("--phase", default="", help="checkpoint phase (default: the latest)")
     ap.add_argument("--new", type=int, default=0, help="also this many new layouts (eval bank)")
+    ap.add_argument("--heldout", type=int, default=0,
+                    help="also the teacher-forced fit on this many expert episodes of the eval bank")  # fmt: skip
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
     root = Path(args.run)
@@ -166,6 +170,20 @@ def main(argv: list[str] | None = None) -> None:
     same = np.array_equal(res["bank_index"][:n], data["bank_index"][:n])
     pol = res["success"][rows]
     exp = data["success"][rows]
+    held = None
+    if args.heldout:  # the expert on eval-bank layouts, rendered: the fit off its own data
+        env_h = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
+        h = demos.generate(env_h, args.heldout, min(t.demo_batch, args.heldout), cfg.seed + 1,
+                           cfg.env.episode_steps, progress=False)  # fmt: skip
+        hrows = np.flatnonzero(h["success"] > 0)
+        htab = agent.instruction_table(
+            text, [env_h.bank.instructions[i] for i in h["bank_index"]], cfg.text.max_len
+        )
+        hv, ha = h["valid"][hrows], h["actions"][hrows]
+        hp = teacher_forced(g, params, h, htab, hrows, 0)
+        hmse = float(((hp - ha) ** 2).mean(-1)[hv > 0].mean())
+        hfirst = hv * (np.arange(hv.shape[1]) < 4)
+        held = (len(hrows), r2(hp, ha, hfirst), r2(hp, ha, hv), hmse)
     new = {}
     if args.new:  # the seen split on the "eval" bank: layouts no demonstration has
         from svm_jax.evaluate import Evaluator
@@ -199,6 +217,10 @@ def main(argv: list[str] | None = None) -> None:
     md.append("|---|---|---|---|")
     for name, a, b, mse in ablations:
         md.append(f"| {name} | {a[0]:.2f}, {a[1]:.2f} | {b[0]:.2f}, {b[1]:.2f} | {mse:.4f} |")
+    if held is not None:
+        n_h, a, b, mse = held
+        md.append(f"| held out: {n_h} successful expert episodes of the eval bank | "
+                  f"{a[0]:.2f}, {a[1]:.2f} | {b[0]:.2f}, {b[1]:.2f} | {mse:.4f} |")  # fmt: skip
     md.append("")
     md.append(f"- object pointers on the spec's objects (A, B), first {SLICE} steps: "
               f"{100 * ptr:.1f} % correct\n")  # fmt: skip

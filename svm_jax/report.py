@@ -82,6 +82,22 @@ def ci95(x: np.ndarray) -> tuple[float, float]:
     return float(x.mean()), t * float(x.std(ddof=1)) / math.sqrt(len(x))
 
 
+def paired_bootstrap(
+    before: np.ndarray, after: np.ndarray, n_boot: int = 10000, seed: int = 0
+) -> tuple[float, float, float]:
+    """Mean of after - before and its 95 % percentile-bootstrap interval, resampling
+    rows (the paired units: episodes, keys) with replacement. before / after: [n] or
+    [n, r] (r repeats of each unit, e.g. seeds on the same episodes, resampled together
+    with their row). Returns (mean, lo, hi); nan for no rows."""
+    d = np.asarray(after, np.float64) - np.asarray(before, np.float64)
+    d = d.reshape(len(d), -1).mean(axis=1)
+    if len(d) == 0:
+        return float("nan"), float("nan"), float("nan")
+    idx = np.random.default_rng(seed).integers(0, len(d), (n_boot, len(d)))
+    lo, hi = np.percentile(d[idx].mean(axis=1), [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi)
+
+
 def fmt(x: np.ndarray, scale: float = 1.0, digits: int = 1) -> str:
     """Mean ± 95 % Student-t half-width of x * scale, "12.3 ± 4.5" (not for success
     rates: ``fmt_rate``)."""

@@ -8,6 +8,7 @@ the missing file or phase.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, NamedTuple
 
 from flax import nnx
 
@@ -88,3 +89,45 @@ def load_policy(
                 ) from None
             return g, state["params"]
     raise TrainingError(f"{run_root}: no policy checkpoint under ckpt/{{{','.join(phases)}}}")
+
+
+class CotrlContext(NamedTuple):
+    """What CoT-RL needs of a run (``cotrl_context``): the training env, the policy's
+    graphdef and starting parameters, the frozen inputs, PPO's optimizer and the jitted
+    ``train_step`` / ``score_step`` (``cotrl.train_step.make_steps``)."""
+
+    env: Any
+    graphdef: nnx.GraphDef
+    params: nnx.State
+    frozen: Any
+    tx: Any
+    train_step: Any
+    score_step: Any
+
+
+def cotrl_context(
+    run_root: Path,
+    cfg: Config,
+    text: Any,
+    phases: tuple[str, ...] = ("dagger", "pretrain"),
+    mesh: Any = None,
+) -> CotrlContext:
+    """The CoT-RL context of a run, built one way for the train command's cotrl phase and
+    the experiments: the run seed's "train" bank of the seen split, its instruction
+    table, the summarizer and phi frozen, and the policy of the first of ``phases`` with
+    a checkpoint (by default after DAgger, else after pretraining)."""
+    from svm_jax import sharding
+    from svm_jax.agent import instruction_table
+    from svm_jax.cotrl import ppo, train_step
+    from svm_jax.env import tabletop
+
+    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="train")
+    g, params = load_policy(run_root, cfg, phases=phases)
+    sg, sp = load_summarizer(run_root, cfg)
+    table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
+    if mesh is not None:
+        frozen = sharding.place_replicated(frozen, mesh)
+    tx = ppo.make_optimizer(cfg.cotrl)
+    step, score = train_step.make_steps(cfg, env, g, sg, text.phi_graphdef, tx, mesh=mesh)
+    return CotrlContext(env, g, params, frozen, tx, step, score)

@@ -61,7 +61,7 @@ from flax import nnx  # noqa: E402
 from svm_jax import compile_stats, sharding  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
-from svm_jax.runs import TrainingError, load_policy, load_summarizer, load_text  # noqa: E402
+from svm_jax.runs import TrainingError, load_text  # noqa: E402
 
 PHASES = ("demos", "text", "summarizer", "pretrain", "dagger", "cotrl", "eval")
 HOST_PHASES = ("demos", "text", "summarizer", "eval")
@@ -602,24 +602,17 @@ def phase_dagger(run: Run, text) -> dict:
 
 def phase_cotrl(run: Run, text) -> dict:
     """CoT-RL fine-tuning: the one compiled train_step, from the pretrained policy."""
-    from svm_jax.agent import instruction_table
-    from svm_jax.cotrl import ppo, train_step
+    from svm_jax.cotrl import train_step
+    from svm_jax.runs import cotrl_context
 
     cfg = run.cfg
-    env = env_for(cfg)
-    g, params = load_policy(run.root, cfg, phases=("dagger", "pretrain"))
-    sg, sp = load_summarizer(run.root, cfg)
-    table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
-    frozen = sharding.place_replicated(frozen, run.mesh)
-    tx = ppo.make_optimizer(cfg.cotrl)
-    step = train_step.make_train_step(cfg, env, g, sg, text.phi_graphdef, tx, mesh=run.mesh)
-    ts0 = train_step.init_train_state(params, tx)._asdict()
+    ctx = cotrl_context(run.root, cfg, text, mesh=run.mesh)
+    ts0 = train_step.init_train_state(ctx.params, ctx.tx)._asdict()
     base = jax.random.key(cfg.seed + 31)
 
     def step_fn(state, i):
         key = sharding.place_replicated(jax.random.fold_in(base, i), run.mesh)
-        ts, m = step(train_step.TrainState(**state), frozen, key)
+        ts, m = ctx.train_step(train_step.TrainState(**state), ctx.frozen, key)
         m = dict(m)
         m["score"] = -m["clip_score"]
         return ts._asdict(), m

@@ -82,3 +82,21 @@ def test_evaluate_tables_start_with_a_generated_header(tmp_path):
     assert re.search(r"- commit: ([0-9a-f]{40}(\+dirty)?|unknown)", text)
     assert re.search(r"- date: \d{4}-\d\d-\d\d \d\d:\d\d UTC", text)
     assert (tmp_path / "table1.csv").read_text().splitlines()[0] == "policy,success %"
+
+
+def test_paired_bootstrap_matches_the_normal_interval_of_a_large_paired_sample():
+    """The percentile bootstrap of a mean paired difference: zero-width when nothing
+    changes, and at n = 4000 within 0.005 of the normal interval mean ± 1.96 sd / sqrt(n);
+    repeats of a unit (seeds on one episode) are averaged within their row."""
+    rng = np.random.default_rng(1)
+    a = (rng.random(4000) < 0.3).astype(float)
+    assert report.paired_bootstrap(a, a) == (0.0, 0.0, 0.0)
+    b = np.where(rng.random(4000) < 0.2, 1.0 - a, a)  # 20 % of outcomes flipped
+    m, lo, hi = report.paired_bootstrap(a, b, n_boot=4000)
+    d = b - a
+    half = 1.96 * d.std(ddof=1) / np.sqrt(len(d))
+    assert m == pytest.approx(d.mean())
+    assert lo == pytest.approx(d.mean() - half, abs=0.005)
+    assert hi == pytest.approx(d.mean() + half, abs=0.005)
+    two = report.paired_bootstrap(np.stack([a, a], 1), np.stack([b, a], 1), n_boot=100)
+    assert two[0] == pytest.approx(d.mean() / 2)
