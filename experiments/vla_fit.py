@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -175,15 +176,17 @@ def main(argv: list[str] | None = None) -> None:
         env_h = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
         h = demos.generate(env_h, args.heldout, min(t.demo_batch, args.heldout), cfg.seed + 1,
                            cfg.env.episode_steps, progress=False)  # fmt: skip
+        with tempfile.TemporaryDirectory() as d:  # the saved form: specs -> target objects
+            demos.save(d, h, env_h, {"split": "seen", "role": "eval"})
+            h, hmeta = demos.load(d)
         hrows = np.flatnonzero(h["success"] > 0)
-        htab = agent.instruction_table(
-            text, [env_h.bank.instructions[i] for i in h["bank_index"]], cfg.text.max_len
-        )
+        htab = agent.instruction_table(text, hmeta["instructions"], cfg.text.max_len)
         hv, ha = h["valid"][hrows], h["actions"][hrows]
         hp = teacher_forced(g, params, h, htab, hrows, 0)
         hmse = float(((hp - ha) ** 2).mean(-1)[hv > 0].mean())
         hfirst = hv * (np.arange(hv.shape[1]) < 4)
-        held = (len(hrows), r2(hp, ha, hfirst), r2(hp, ha, hv), hmse)
+        hptr = pointer_accuracy(g, params, h, htab, hrows, h["target_objects"])
+        held = (len(hrows), r2(hp, ha, hfirst), r2(hp, ha, hv), hmse, hptr)
     new = {}
     if args.new:  # the seen split on the "eval" bank: layouts no demonstration has
         from svm_jax.evaluate import Evaluator
@@ -218,12 +221,14 @@ def main(argv: list[str] | None = None) -> None:
     for name, a, b, mse in ablations:
         md.append(f"| {name} | {a[0]:.2f}, {a[1]:.2f} | {b[0]:.2f}, {b[1]:.2f} | {mse:.4f} |")
     if held is not None:
-        n_h, a, b, mse = held
+        n_h, a, b, mse, _ = held
         md.append(f"| held out: {n_h} successful expert episodes of the eval bank | "
                   f"{a[0]:.2f}, {a[1]:.2f} | {b[0]:.2f}, {b[1]:.2f} | {mse:.4f} |")  # fmt: skip
     md.append("")
     md.append(f"- object pointers on the spec's objects (A, B), first {SLICE} steps: "
-              f"{100 * ptr:.1f} % correct\n")  # fmt: skip
+              f"{100 * ptr:.1f} % correct"
+              + ("" if held is None else f"; on the held-out episodes {100 * held[4]:.1f} %")
+              + "\n")  # fmt: skip
     md.append("| replay of the same layouts | episodes | success % [95 %] |")
     md.append("|---|---|---|")
     md.append(f"| expert (the demonstrations) | {len(rows)} | {fmt_rate(exp)} |")

@@ -366,6 +366,12 @@ class TrainConfig:
     (``pretrain.pointer_loss``; 0 = none). Before the pointers the policy's fit did not
     change when each episode got another's instruction: it never learned which object
     the instruction names (``experiments/vla_fit.py``, BUILD_NOTES, Training)."""
+    bc_grounding: int = 0
+    """Grounding instructions per demonstration: other tasks of its family on the same
+    table, phrased as the bank phrases them, on which pretraining also scores the object
+    pointers (at ``pretrain.GROUND_FRAMES`` frames of each window, weight
+    ``bc_pointer_weight``; 0 = none). Without them the pointers memorise the layouts
+    (``svm_jax.data.grounding``)."""
     dagger_rounds: int = 0
     """DAgger rounds after pretraining (Ross et al. 2011; 0 skips the phase, as the paper
     has none): each rolls the policy and the expert out beta-mixed on the "dagger" task

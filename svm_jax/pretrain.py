@@ -32,6 +32,39 @@ from svm_jax.models.fusion import Gates
 from svm_jax.models.normalize import decay_mask
 from svm_jax.models.policy import POLICY_OBS, PolicyObs
 
+GROUND_FRAMES = 4
+"""Frames of each training window (evenly spaced from its first) whose pointers are also
+scored on a grounding instruction of the same scene (``svm_jax.data.grounding``)."""
+
+
+class Grounding(NamedTuple):
+    """Encoded grounding instructions: tokens [N, M, L, d], mask [N, M, L] and the slots
+    they name, objects [N, M, POINTERS] (-1: none), for M instructions of each of N
+    episodes (per-batch: N = B windows and M = ``GROUND_FRAMES``)."""
+
+    tokens: jax.Array
+    mask: jax.Array
+    objects: jax.Array
+
+
+def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: str, max_len: int):
+    """The demonstrations' grounding instructions (``svm_jax.data.grounding``), encoded
+    once by the frozen instruction encoder: a ``Grounding`` over the episodes of
+    ``meta``; None for ``per_episode`` 0."""
+    from svm_jax.agent import instruction_table
+    from svm_jax.data import grounding
+
+    if per_episode <= 0:
+        return None
+    texts, objects = grounding.instructions(meta, per_episode, seed, style)
+    tab = instruction_table(text, texts, max_len)
+    n = len(meta["instructions"])
+    return Grounding(
+        tab.tokens.reshape(n, per_episode, *tab.tokens.shape[1:]),
+        tab.mask.reshape(n, per_episode, -1),
+        jnp.asarray(objects),
+    )
+
 
 class BCBatch(NamedTuple):
     """obs: PolicyObs [B, T, ...]; actions [B, T, 7]; valid [B, T]; text tokens [B, L, d],
@@ -44,6 +77,9 @@ class BCBatch(NamedTuple):
     text_tokens: jax.Array
     text_mask: jax.Array
     objects: jax.Array | None = None
+    ground: Grounding | None = None
+    """Grounding instructions of the window's scene at ``GROUND_FRAMES`` of its frames:
+    tokens [B, F, L, d], mask [B, F, L], objects [B, F, POINTERS] (None: none)."""
 
 
 def stored_obs(fields: dict[str, np.ndarray]) -> PolicyObs:
@@ -54,18 +90,34 @@ def stored_obs(fields: dict[str, np.ndarray]) -> PolicyObs:
     return PolicyObs(*(jnp.asarray(f[k], jnp.float32) for k in POLICY_OBS))
 
 
-def to_batch(host: dict[str, np.ndarray], text_tokens: jax.Array, text_mask: jax.Array) -> BCBatch:
+def to_batch(
+    host: dict[str, np.ndarray],
+    text_tokens: jax.Array,
+    text_mask: jax.Array,
+    grounding: Grounding | None = None,
+    key: tuple[int, int] = (0, 0),
+) -> BCBatch:
     """A ``svm_jax.data.demos.batches`` dict -> BCBatch (rgb uint8 -> [0, 1], depth -> float32).
 
     ``text_tokens`` / ``text_mask`` are the tables over the demonstration's episodes,
-    indexed by ``host["episode"]``.
+    indexed by ``host["episode"]``; ``grounding`` (``grounding_table``) the episodes'
+    grounding instructions, of which each window takes ``GROUND_FRAMES`` drawn by ``key``
+    (seed, step): a pure function of the step, as the batch is.
     """
     obs = stored_obs(host)
     e = jnp.asarray(host["episode"])
     objects = host.get("target_objects")
+    ground = None
+    if grounding is not None:
+        m = np.random.default_rng([*key, 7]).integers(
+            0, grounding.objects.shape[1], (len(host["episode"]), GROUND_FRAMES)
+        )
+        sel = (e[:, None], jnp.asarray(m))
+        ground = Grounding(grounding.tokens[sel], grounding.mask[sel], grounding.objects[sel])
     return BCBatch(
         obs, jnp.asarray(host["actions"], jnp.float32), jnp.asarray(host["valid"], jnp.float32),
         text_tokens[e], text_mask[e], None if objects is None else jnp.asarray(objects, jnp.int32),
+        ground,
     )  # fmt: skip
 
 
@@ -99,6 +151,10 @@ def bc_loss(
         ce, acc = pointer_loss(logits, batch.objects, v)
         loss = loss + pointer_weight * ce
         metrics |= {"pointer_ce": ce, "pointer_acc": acc}
+    if batch.ground is not None:  # the same scenes' other instructions, at a few frames
+        ce, acc = _grounding_loss(policy, batch, gates)
+        loss = loss + pointer_weight * ce
+        metrics |= {"ground_ce": ce, "ground_acc": acc}
     if out.chunk is not None:  # model.action_chunk: the next H - 1 actions, inside the window
         target, mask = chunk_targets(a, v, out.chunk.shape[-2])
         m = jnp.maximum(mask.sum(), 1.0)
@@ -106,6 +162,20 @@ def bc_loss(
         loss = loss + chunk_mse
         metrics["chunk_mse"] = chunk_mse
     return loss, {"loss": loss, **metrics}
+
+
+def _grounding_loss(policy: Any, batch: BCBatch, gates: Gates) -> tuple[jax.Array, jax.Array]:
+    """The pointers' cross-entropy and accuracy on the grounding instructions, each at its
+    frame of the window (frames 0, T / F, 2 T / F, ...)."""
+    g = batch.ground
+    b, t = batch.valid.shape
+    f = g.objects.shape[1]
+    at = jnp.arange(f) * max(t // f, 1)
+    flat = lambda a: a.reshape(b * f, *a.shape[2:])
+    obs = PolicyObs(*(flat(a[:, at]) for a in batch.obs))
+    gates_g = Gates(*(jnp.broadcast_to(x, (b * f,)) for x in gates))
+    _, logits = policy.encode(obs, flat(g.tokens), flat(g.mask), gates_g, pointers=True)
+    return pointer_loss(logits[:, None], flat(g.objects), flat(batch.valid[:, at])[:, None])
 
 
 NLL_Z_MAX = 10.0

@@ -439,6 +439,10 @@ def phase_pretrain(run: Run, text) -> dict:
 
     cfg, t = run.cfg, run.cfg.train
     data, table = _demo_tables(run, text)
+    ground = pretrain.grounding_table(
+        text, demos.load(run.root / "demos")[1], t.bc_grounding, cfg.seed,
+        cfg.env.paraphrase if cfg.env.paraphrase != "heldout" else "canonical", cfg.text.max_len,
+    )  # fmt: skip
     stats = normalize.statistics(data)  # a function of the demonstrations: same on resume
     normalize.save(run.root / "normalization.json", stats)
     g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
@@ -448,7 +452,7 @@ def phase_pretrain(run: Run, text) -> dict:
 
     def step_fn(state, i):
         host = demos.batch_at(data, i, t.bc_batch, t.bc_window, cfg.seed)
-        batch = pretrain.to_batch(host, table.tokens, table.mask)
+        batch = pretrain.to_batch(host, table.tokens, table.mask, ground, (cfg.seed, i))
         p, o, m = step(state["params"], state["opt"], sharding.global_batch(batch, run.mesh))
         return {"params": p, "opt": o}, m
 
