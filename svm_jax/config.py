@@ -170,7 +170,7 @@ class TextConfig:
 class ModelConfig:
     """The SpatialVLA-Mamba policy (owned by ``svm_jax.models``).
 
-    Defaults are the ``tiny`` preset (fast on CPU). Values the paper does not give,
+    Defaults are the ``tiny`` preset (fast on CPU; ``TINY``). Values the paper does not give,
     as chosen for the ``paper`` preset: decoder depth 4; Mamba d_state 16, d_conv 4,
     expand 2, dt_rank ceil(d/16), dt in [1e-3, 0.1]; fusion = 1 block of masked
     self-attention + cross-attention to text + MLP, 12 heads; geometry MLPs
@@ -256,7 +256,7 @@ class ModelConfig:
 
 @dataclasses.dataclass(frozen=True)
 class CotrlConfig:
-    """CoT-RL (paper sec. 3.3; owned by ``svm_jax.cotrl``). Defaults are the ``tiny`` preset.
+    """CoT-RL (paper sec. 3.3; owned by ``svm_jax.cotrl``). Defaults are the ``tiny`` preset (``TINY``).
 
     Shapes: candidates K = beam_width, horizon T = beam_horizon; symbols [K, T];
     summaries [K, summary_len + 1] token ids. PPO defaults are the paper's
@@ -333,7 +333,8 @@ class CotrlConfig:
 class TrainConfig:
     """The phases of ``python -m svm_jax.train`` (owned by ``svm_jax.train``).
 
-    Defaults are the ``tiny`` preset, sized to run end to end on 2 CPU cores.
+    Defaults are the ``tiny`` preset's, sized to run end to end on 2 CPU cores, except the
+    demonstrations and pretraining steps that ``TINY`` sets.
     """
 
     demo_episodes: int = 32
@@ -366,7 +367,7 @@ class TrainConfig:
     (``pretrain.pointer_loss``; 0 = none). Before the pointers the policy's fit did not
     change when each episode got another's instruction: it never learned which object
     the instruction names (``experiments/vla_fit.py``, BUILD_NOTES, Training)."""
-    bc_grounding: int = 0
+    bc_grounding: int = 16
     """Grounding instructions per demonstration: other tasks of its family on the same
     table, phrased as the bank phrases them, on which pretraining also scores the object
     pointers (at ``pretrain.GROUND_FRAMES`` frames of each window, weight
@@ -435,8 +436,17 @@ class Config:
     mesh: MeshConfig = MeshConfig()
 
 
+TINY = Config(
+    env=EnvConfig(families="push"),
+    train=TrainConfig(demo_episodes=128, demo_noise=0.3, bc_steps=2000),
+)
+"""The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
+demonstrations and 2000 pretraining steps, the smallest setting measured to learn on
+2 CPU cores (BUILD_NOTES, Training and evaluation); ``--env.families ""`` trains on all
+five families."""
+
 PRESETS: dict[str, Config] = {
-    "tiny": Config(),
+    "tiny": TINY,
     "paper": Config(
         name="paper",
         env=EnvConfig(image_size=224),

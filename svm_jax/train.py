@@ -119,7 +119,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--seed", type=int, default=None, help="config seed")
     compile_stats.add_flag(ap)
     docs = field_docs()
-    base = Config()
+    base = config_lib.PRESETS["tiny"]
     g = ap.add_argument_group("config fields (--section.field VALUE)")
     for path in config_paths():
         section, name = path.split(".")

@@ -155,3 +155,27 @@ def test_action_noise_moves_the_arm_and_records_the_actors_clean_action(state_en
         np.testing.assert_array_equal(np.asarray(traj.action), np.broadcast_to(still, (2, 6, 7)))
     moved = np.linalg.norm(hand(runs[0.5][0]) - hand(runs[0.0][0]), axis=-1)
     assert np.all(moved > 0.005), moved  # 6 steps of N(0, (0.5 * 2 cm)^2) per axis
+
+
+def test_grounding_instructions_name_on_table_objects_the_parser_recovers(run, tmp_path):
+    """``data.grounding``: each demonstration's extra instructions are tasks of its own
+    family on its own table, and the language parser (an independent path from text to
+    spec) recovers from each text the very objects it is labelled with."""
+    from svm_jax.data import grounding
+    from svm_jax.env import language
+    from svm_jax.env.spec import ObjectDesc
+
+    env, data = run
+    demos.save(tmp_path, data, env, {"split": "seen"})
+    _, meta = demos.load(tmp_path)
+    texts, objects = grounding.instructions(meta, 6, seed=0)
+    assert len(texts) == EPISODES * 6 and objects.shape == (EPISODES, 6, 2)
+    assert texts == grounding.instructions(meta, 6, seed=0)[0]  # deterministic in the seed
+    for e in range(EPISODES):
+        slots = [k for k, v in enumerate(meta["on_table"][e]) if v]
+        sub = tuple(ObjectDesc(**meta["scenes"][e][k]) for k in slots)
+        assert len({tuple(o) for o in objects[e]}) > 1  # not one pair repeated
+        for m in range(6):
+            spec = language.parse(texts[e * 6 + m], sub)
+            assert spec.family == meta["families"][e]
+            assert [slots[s] for s in spec.objects[:2]] == objects[e, m].tolist()

@@ -288,3 +288,31 @@ def test_target_objects_are_the_specs_moved_object_and_reference():
                       {"family": "order_by_size", "objects": [0, 2, 5]},
                       {"chain": [{"family": "stack", "objects": [1, 2]}]}]}  # fmt: skip
     np.testing.assert_array_equal(demos.target_objects(meta), [[3, 1], [-1, -1], [-1, -1]])
+
+
+def test_grounding_term_scores_the_pointers_of_each_frames_own_instruction(inputs):
+    """``BCBatch.ground``: frame f of the window (0, T / F, ...) is encoded with its own
+    grounding instruction, and bc_loss's ground_ce is the pointer loss of those logits."""
+    g, state = _split("mamba")
+    f = pretrain.GROUND_FRAMES
+    obs = random_obs(6, CFG, (B, T), n_present=CFG.env.max_objects - 2)
+    tokens, mask = random_text(7, CFG, B)
+    g_tokens, g_mask = random_text(8, CFG, B * f)
+    objects = jnp.asarray(np.random.default_rng(9).integers(0, 4, (B, f, 2)), jnp.int32)
+    ground = pretrain.Grounding(
+        g_tokens.reshape(B, f, *g_tokens.shape[1:]), g_mask.reshape(B, f, -1), objects
+    )
+    batch = pretrain.BCBatch(obs, normal(10, (B, T, 7)), jnp.ones((B, T)), tokens, mask,
+                             None, ground)  # fmt: skip
+    _, m = pretrain.bc_loss(g, state, batch, Gates.make(), 0.1, 1.0)
+    policy = nnx.merge(g, state)
+    at = np.arange(f) * (T // f)
+    ce = []
+    for b in range(B):
+        for j, t in enumerate(at):
+            o = jax.tree.map(lambda a, b=b, t=t: a[b : b + 1, t], obs)
+            _, lg = policy.encode(o, ground.tokens[b, j][None], ground.mask[b, j][None],
+                                  Gates.make(), pointers=True)  # fmt: skip
+            logp = jax.nn.log_softmax(lg[0], -1)
+            ce += [-float(logp[p, int(objects[b, j, p])]) for p in range(2)]
+    np.testing.assert_allclose(float(m["ground_ce"]), np.mean(ce), rtol=1e-4)
