@@ -18,8 +18,9 @@ os.environ.setdefault("SVM_JAX_COMPILE_CACHE", "off")
 
 import pytest  # noqa: E402
 
-ENV_OVERRIDES = dict(obs_mode="state", task_bank_size=16)
-"""The shared env: state observations (no rendering in the compiled step), a small bank."""
+ENV_OVERRIDES = dict(obs_mode="state", task_bank_size=16, families="")
+"""The shared env: state observations (no rendering in the compiled step), a small bank,
+every task family (the tiny preset trains on push alone)."""
 
 
 @pytest.fixture(scope="session")
