@@ -378,3 +378,22 @@ def test_physics_cost_counts_fewer_pairs_when_only_the_hand_collides():
     assert hand["candidate pairs"] < arm["candidate pairs"]
     assert hand["pairs collided"] <= hand["candidate pairs"]
     assert hand["contact slots"] == EnvConfig().max_contact_points
+
+
+def test_cotrl_success_reports_paired_differences_from_the_same_episodes():
+    """cotrl_success's table: each (N, seed) row's difference is after - before on the same
+    episodes, the pooled row averages the seeds, and N = 0 is the starting policy."""
+    from svm_jax import config as config_lib
+
+    cs = _script("cotrl_success")
+    before = np.array([1, 0, 0, 1, 0, 0, 0, 0], float)
+    rows = {"before": before, "clip": {0: [0.3] * 6, 1: [0.2] * 6}, "seconds": {0: 1.0, 1: 2.0},
+            "after": {(5, 0): np.array([1, 1, 0, 1, 0, 0, 0, 0], float),
+                      (5, 1): np.array([1, 1, 1, 1, 0, 0, 0, 0], float)}}  # fmt: skip
+    md = cs.report_md(config_lib.get_preset("tiny"), rows, [5], [0, 1], Path("run"))
+    assert "| 0 (w/o CoT-RL) | - | 25.0 [" in md
+    assert "| 5 | 0 | 37.5 [" in md and "| +12.5 [" in md  # one episode of 8 gained
+    assert "| 5 | 1 | 50.0 [" in md and "| +25.0 [" in md
+    assert "| 5 | 2 | +18.8 [" in md  # the mean over both seeds
+    with pytest.raises(SystemExit, match="positive step counts"):
+        cs.main(["--run", "run", "--steps", "0"])
