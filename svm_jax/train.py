@@ -377,13 +377,14 @@ def phase_summarizer(run: Run, text) -> dict:
 
 
 def _demo_tables(run: Run, text):
-    """Instruction tables over the demonstration episodes ([N, L, d], [N, L])."""
+    """(arrays, instruction tables over the demonstration episodes ([N, L, d], [N, L]),
+    meta) of the run's demonstrations."""
     from svm_jax.agent import instruction_table
     from svm_jax.data import demos
 
     data, meta = demos.load(run.root / "demos")
     table = instruction_table(text, meta["instructions"], run.cfg.text.max_len)
-    return data, table
+    return data, table, meta
 
 
 def _loop(run: Run, phase: str, total: int, state: Any, step_fn, meta_fn=None) -> tuple[Any, dict]:
@@ -438,9 +439,9 @@ def phase_pretrain(run: Run, text) -> dict:
     from svm_jax.models import build, normalize
 
     cfg, t = run.cfg, run.cfg.train
-    data, table = _demo_tables(run, text)
+    data, table, meta = _demo_tables(run, text)
     ground = pretrain.grounding_table(
-        text, demos.load(run.root / "demos")[1], t.bc_grounding, cfg.seed,
+        text, meta, t.bc_grounding, cfg.seed,
         cfg.env.paraphrase if cfg.env.paraphrase != "heldout" else "canonical", cfg.text.max_len,
     )  # fmt: skip
     stats = normalize.statistics(data)  # a function of the demonstrations: same on resume
