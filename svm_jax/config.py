@@ -224,6 +224,11 @@ class ModelConfig:
     fusion_layers: int = 1
     fusion_heads: int = 4
     fusion_mlp_ratio: int = 4
+    pair_tokens: bool = False
+    """Fuse the K^2 pair tokens E_P as tokens of their own (eq. 4's X; the paper preset);
+    false: only through the object tokens, each of which adds the mean of its pairs. At
+    32 px and K = 8 that is 40 fused tokens instead of 104, and a pretraining step 1.7x
+    cheaper on a CPU at the same success (BUILD_NOTES, "The tiny run's time")."""
     alpha_geo_init: float = 2.0
     """Initial weighting factor of spatial tokens in the step pooling (learned, > 0)."""
     prev_action: bool = False
@@ -438,10 +443,10 @@ class Config:
 
 TINY = Config(
     env=EnvConfig(families="push"),
-    train=TrainConfig(demo_episodes=128, demo_noise=0.3, bc_steps=2000),
+    train=TrainConfig(demo_episodes=128, demo_noise=0.3, bc_steps=1000),
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
-demonstrations and 2000 pretraining steps, the smallest setting measured to learn on
+demonstrations and 1000 pretraining steps, the smallest setting measured to learn on
 2 CPU cores (BUILD_NOTES, Training and evaluation); ``--env.families ""`` trains on all
 five families."""
 
@@ -471,6 +476,7 @@ PRESETS: dict[str, Config] = {
             resnet_output_stride=16,
             resnet_groups=32,
             geo_hidden=256,
+            pair_tokens=True,
             fusion_heads=12,
             tf_heads=12,
         ),

@@ -66,6 +66,22 @@ def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: s
     )
 
 
+def trim_text(table: Any, ground: Grounding | None = None) -> tuple[Any, Grounding | None]:
+    """An instruction table (``agent.Instructions``) and grounding cut to the longest
+    instruction's token count: the padding past it is masked everywhere the policy reads
+    text, so this changes no output, only the cost of every cross-attention to it (48
+    slots hold push instructions of at most about 20 MiniLM tokens)."""
+    masks = [np.asarray(table.mask).reshape(-1, table.mask.shape[-1])]
+    if ground is not None:
+        masks.append(np.asarray(ground.mask).reshape(-1, ground.mask.shape[-1]))
+    valid = np.concatenate(masks) > 0.5
+    n = max(int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1, 1)
+    table = table._replace(tokens=table.tokens[:, :n], mask=table.mask[:, :n])
+    if ground is not None:
+        ground = ground._replace(tokens=ground.tokens[..., :n, :], mask=ground.mask[..., :n])
+    return table, ground
+
+
 class BCBatch(NamedTuple):
     """obs: PolicyObs [B, T, ...]; actions [B, T, 7]; valid [B, T]; text tokens [B, L, d],
     mask [B, L]; objects [B, POINTERS] int32: the slots of the task's objects A and B

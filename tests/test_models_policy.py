@@ -316,3 +316,34 @@ def test_grounding_term_scores_the_pointers_of_each_frames_own_instruction(input
             logp = jax.nn.log_softmax(lg[0], -1)
             ce += [-float(logp[p, int(objects[b, j, p])]) for p in range(2)]
     np.testing.assert_allclose(float(m["ground_ce"]), np.mean(ce), rtol=1e-4)
+
+
+def test_trimmed_text_changes_no_output_and_keeps_the_longest_instruction(inputs):
+    from svm_jax.agent import Instructions
+
+    obs, tokens, mask, prev = inputs
+    mask = mask.at[1, 3:].set(0.0)  # instruction 1 is shorter; 0 sets the length
+    n_valid = int(np.flatnonzero(np.asarray(mask[0])).max()) + 1
+    table = Instructions(tokens, mask, jnp.zeros((B, 4)))
+    trimmed, _ = pretrain.trim_text(table)
+    assert trimmed.tokens.shape[1] == n_valid < tokens.shape[1]
+    full = _encode_fn()(_split("mamba")[1], obs, tokens, mask, Gates.make(), prev)
+    cut = _encode_fn()(_split("mamba")[1], obs, trimmed.tokens, trimmed.mask, Gates.make(), prev)
+    np.testing.assert_allclose(np.asarray(cut), np.asarray(full), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("pair_tokens", [True, False])
+def test_pair_tokens_option_sets_the_fused_sequence_and_geometry_gate_removes_poses(
+    inputs, pair_tokens
+):
+    cfg = replace(CFG, model=replace(CFG.model, pair_tokens=pair_tokens))
+    policy = build(cfg, fast_rngs(0))
+    obs, tokens, mask, prev = inputs
+    n, k = 2 * policy.grid**2, cfg.env.max_objects
+    h, hmask, kinds, _ = policy.fused_tokens(obs, tokens, mask, Gates.make())
+    assert h.shape[1] == n + k + (k * k if pair_tokens else 0) == kinds.shape[0]
+    enc = jax.jit(lambda o, g: policy.encode(o, tokens, mask, g, prev))
+    moved = obs._replace(poses=_other(obs, 21).poses)
+    on, off = Gates.make(), Gates.make(use_geometry=0.0)
+    assert not np.allclose(enc(obs, on), enc(moved, on))  # the poses reach x_t ...
+    np.testing.assert_array_equal(enc(obs, off), enc(moved, off))  # ... unless gated off

@@ -1,7 +1,7 @@
 """Cross-modal fusion (eq. 4) and the per-step decoder input x_t.
 
-Tokens X = [V_RGB (N) | V_Depth (N) | O (K) | E_P (K*K)], each modality
-projected to d and tagged with a learned type embedding (grid tokens also share a
+Tokens X = [V_RGB (N) | V_Depth (N) | O (K) | E_P (K*K)] (E_P only with
+``pair_tokens``: ``ModelConfig.pair_tokens``), each modality projected to d and tagged with a learned type embedding (grid tokens also share a
 learned 2-D position embedding). O are object tokens: slot k's box token E_B,
 the mean of its pair tokens E_P(k, .), and the RGB and depth features pooled inside
 its box (RoIAlign on the ViT grid, on the image's pixels, which keeps the object's
@@ -193,9 +193,11 @@ class Fusion(nnx.Module):
         proprio_dim: int,
         action_dim: int,
         alpha_geo: float,
+        pair_tokens: bool = True,
         rngs: nnx.Rngs,
     ):
         init = nnx.initializers.normal(0.02)
+        self.pair_tokens = pair_tokens
         self.rgb_proj = nnx.Linear(d_rgb, d, rngs=rngs)
         self.depth_proj = nnx.Linear(d_depth, d, rngs=rngs)
         self.text_proj = nnx.Linear(d_text, d, rngs=rngs)
@@ -236,7 +238,8 @@ class Fusion(nnx.Module):
         e_p: jax.Array,
         masks: tuple[jax.Array, jax.Array, jax.Array],
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Concatenated tokens X [B, M, d], mask bool [B, M], kinds [M] (``TOKEN_KINDS``)."""
+        """Concatenated tokens X [B, M, d], mask bool [B, M], kinds [M] (``TOKEN_KINDS``).
+        Without ``pair_tokens`` X ends at the object tokens (which pool the pairs)."""
         depth_on, box_on, pair_on = masks
         b, n = v_rgb.shape[:2]
         te = self.type_embed[...]
@@ -244,25 +247,28 @@ class Fusion(nnx.Module):
             self.rgb_proj(v_rgb) + self.grid_pos[...] + te[0],
             self.depth_proj(v_depth) + self.grid_pos[...] + te[1],
             objects + te[2],
-            e_p + te[3],
         ]
-        mask = jnp.concatenate(
-            [jnp.ones((b, n), bool), jnp.broadcast_to(depth_on[:, None], (b, n)), box_on, pair_on],
-            axis=1,
-        )
-        sizes = (n, n, objects.shape[1], e_p.shape[1])
+        masks_ = [jnp.ones((b, n), bool), jnp.broadcast_to(depth_on[:, None], (b, n)), box_on]
+        if self.pair_tokens:
+            parts.append(e_p + te[3])
+            masks_.append(pair_on)
+        mask = jnp.concatenate(masks_, axis=1)
+        sizes = [p.shape[1] for p in parts]
         kinds = jnp.concatenate([jnp.full((s,), i, jnp.int32) for i, s in enumerate(sizes)])
         return zero_masked(jnp.concatenate(parts, axis=1), mask), mask, kinds
+
+    def project_text(self, text_tokens: jax.Array, text_mask: jax.Array) -> jax.Array:
+        """T projected to d: text_tokens [B, L, d_text], text_mask bool [B, L] -> [B, L, d]."""
+        return zero_masked(self.text_ln(self.text_proj(text_tokens)), text_mask)
 
     def __call__(
         self,
         x: jax.Array,
         mask: jax.Array,
-        text_tokens: jax.Array,
+        text: jax.Array,
         text_mask: jax.Array,
-    ) -> tuple[jax.Array, jax.Array]:
-        """H = Attn(X, T). x: [B, M, d]; text_tokens: [B, L, d_text]. Returns H, projected T."""
-        text = zero_masked(self.text_ln(self.text_proj(text_tokens)), text_mask)
+    ) -> jax.Array:
+        """H = Attn(X, T). x: [B, M, d]; text: [B, L, d], T projected (``project_text``)."""
         for block in self.blocks:
             x = block(x, mask, text, text_mask)
-        return zero_masked(self.ln(x), mask), text
+        return zero_masked(self.ln(x), mask)

@@ -181,6 +181,7 @@ class Policy(nnx.Module):
             proprio_dim=PROPRIO_DIM,
             action_dim=m.action_dim,
             alpha_geo=m.alpha_geo_init,
+            pair_tokens=m.pair_tokens,
             rngs=rngs,
         )
         self.decoder = make_decoder(cfg, rngs)
@@ -202,12 +203,16 @@ class Policy(nnx.Module):
     def fused_tokens(
         self, obs: Any, text_tokens: jax.Array, text_mask: jax.Array, gates: Gates
     ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-        """H [B, M, d] with M = 2N + K + K^2, its mask bool [B, M], token kinds [M]
-        (``fusion.TOKEN_KINDS``), and the projected text [B, L, d]. ``obs`` in the
-        env's units."""
-        return self._fused_tokens(self.norm.obs(policy_obs(obs)), text_tokens, text_mask, gates)
+        """H [B, M, d] with M = 2N + K (+ K^2 with ``model.pair_tokens``), its mask bool
+        [B, M], token kinds [M] (``fusion.TOKEN_KINDS``), and the projected text [B, L, d].
+        ``obs`` in the env's units."""
+        text_mask = text_mask > 0.5
+        text = self.fusion.project_text(text_tokens, text_mask)
+        h, mask, kinds = self._fused_tokens(self.norm.obs(policy_obs(obs)), text, text_mask, gates)
+        return h, mask, kinds, text
 
-    def _fused_tokens(self, obs, text_tokens, text_mask, gates):
+    def _fused_tokens(self, obs, text, text_mask, gates):
+        """H, its mask and kinds from normalised obs and projected text (bool mask)."""
         v_rgb = self.vit(obs.rgb)
         fmap = self.resnet(obs.depth)
         v_depth = grid_tokens(fmap, self.grid)
@@ -222,9 +227,7 @@ class Policy(nnx.Module):
         pairs = pooled_pairs(e_p, masks[2], k)
         objects = self.fusion.objects(e_b, pairs, roi_rgb, roi_depth, masks[0])
         x, mask, kinds = self.fusion.tokens(v_rgb, v_depth, objects, e_p, masks)
-        text_mask = text_mask > 0.5
-        h, text = self.fusion(x, mask, text_tokens, text_mask)
-        return h, mask, kinds, text
+        return self.fusion(x, mask, text, text_mask), mask, kinds
 
     def encode(
         self,
@@ -242,8 +245,15 @@ class Policy(nnx.Module):
         Returns x_t: [B, d]; with ``pointers``, (x_t, the object pointers' logits
         [B, POINTERS, K]).
         """
+        text_mask = text_mask > 0.5
+        text = self.fusion.project_text(text_tokens, text_mask)
+        x, logits = self._encode(obs, text, text_mask, gates, prev_action)
+        return (x, logits) if pointers else x
+
+    def _encode(self, obs, text, text_mask, gates, prev_action):
+        """``encode`` on projected text (bool mask): (x_t, pointer logits)."""
         obs = self.norm.obs(policy_obs(obs))
-        h, mask, kinds, text = self._fused_tokens(obs, text_tokens, text_mask, gates)
+        h, mask, kinds = self._fused_tokens(obs, text, text_mask, gates)
         if prev_action is None or not self.use_prev_action:  # off: the layer sees zeros
             prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
         else:
@@ -251,11 +261,10 @@ class Policy(nnx.Module):
         n, k = 2 * self.grid * self.grid, obs.box_mask.shape[-1]  # H = [rgb | depth | O | P]
         obj_on = mask[:, n : n + k]  # present and not gated off
         geo = hand_features(obs.hand_poses) * obj_on[..., None].astype(h.dtype)
-        x, logits = self.fusion.step_input(
-            h, mask, kinds, text, text_mask > 0.5, obs.proprio, prev_action,
+        return self.fusion.step_input(
+            h, mask, kinds, text, text_mask, obs.proprio, prev_action,
             h[:, n : n + k], obj_on, geo,
         )  # fmt: skip
-        return (x, logits) if pointers else x
 
     def encode_sequence(
         self,
@@ -268,8 +277,9 @@ class Policy(nnx.Module):
     ) -> jax.Array | tuple[jax.Array, jax.Array]:
         """encode over time in one batch: obs fields [B, T, ...]; prev_action [B, T, 7].
 
-        Text and gates are per episode ([B, L, ...], [] or [B]). Returns x: [B, T, d];
-        with ``pointers``, (x, the pointer logits [B, T, POINTERS, K]).
+        Text and gates are per episode ([B, L, ...], [] or [B]); the text is projected
+        once per episode, not per frame. Returns x: [B, T, d]; with ``pointers``, (x, the
+        pointer logits [B, T, POINTERS, K]).
         """
         b, t = obs.proprio.shape[:2]
         flat = lambda a: a.reshape(b * t, *a.shape[2:])
@@ -277,9 +287,9 @@ class Policy(nnx.Module):
         obs_flat = PolicyObs(*(flat(getattr(obs, f)) for f in POLICY_OBS))
         gates_flat = Gates(*(rep(jnp.broadcast_to(g, (b,))) for g in gates))
         prev = None if prev_action is None else flat(prev_action)
-        x, logits = self.encode(
-            obs_flat, rep(text_tokens), rep(text_mask), gates_flat, prev, pointers=True
-        )
+        text_mask = text_mask > 0.5
+        text = self.fusion.project_text(text_tokens, text_mask)
+        x, logits = self._encode(obs_flat, rep(text), rep(text_mask), gates_flat, prev)
         x = x.reshape(b, t, -1)
         return (x, logits.reshape(b, t, *logits.shape[1:])) if pointers else x
 
