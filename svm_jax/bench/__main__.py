@@ -11,7 +11,7 @@ import sys
 
 from svm_jax.xla_flags import set_mjx_cpu_flags
 
-BENCHES = ("env", "decoder", "params", "train_step")
+BENCHES = ("env", "decoder", "params", "pretrain", "train_step")
 
 
 def main(argv: list[str] | None = None) -> None:
