@@ -690,9 +690,20 @@ def to_dict(cfg: Config) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+LEGACY: dict[str, Any] = {"model.pair_tokens": True}
+"""Fields added with a default that changes what older runs' config.json meant: their
+value before the field existed (pair tokens were always fused as tokens of their own)."""
+
+
 def from_dict(d: dict[str, Any]) -> Config:
-    """The inverse of ``to_dict``; unknown keys raise ConfigError naming them."""
+    """The inverse of ``to_dict``; unknown keys raise ConfigError naming them. A field
+    missing from ``d`` takes its default, except where ``LEGACY`` gives the value runs
+    saved before the field existed were trained with."""
     out = Config()
+    for path, v in LEGACY.items():
+        section, name = path.split(".")
+        if isinstance(d.get(section), dict) and name not in d[section]:
+            out = set_path(out, path, v)
     for section, values in d.items():
         if not isinstance(values, dict):
             out = set_path(out, section, _coerce(section, values))

@@ -35,6 +35,9 @@ def test_overrides_are_typed_and_bad_ones_name_the_field():
     assert cfg.env.depth_noise == 0.2 and cfg.train.bc_steps == 7 and cfg.env.render_meshes
     assert cfg.env.families == "stack,push"
     assert config_lib.from_dict(json.loads(json.dumps(config_lib.to_dict(cfg)))) == cfg
+    old = config_lib.to_dict(cfg)  # a run saved before model.pair_tokens existed
+    del old["model"]["pair_tokens"]
+    assert not cfg.model.pair_tokens and config_lib.from_dict(old).model.pair_tokens
     bad = {
         "model.decoderr=mamba": "model.decoderr",
         "model.decoder=rnn": "model.decoder",
