@@ -69,8 +69,8 @@ def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: s
 def trim_text(table: Any, ground: Grounding | None = None) -> tuple[Any, Grounding | None]:
     """An instruction table (``agent.Instructions``) and grounding cut to the longest
     instruction's token count: the padding past it is masked everywhere the policy reads
-    text, so this changes no output, only the cost of every cross-attention to it (48
-    slots hold push instructions of at most about 20 MiniLM tokens)."""
+    text, so this changes no output, only the cost of every cross-attention to it (the
+    tiny run's push instructions take 10-12 of the 48 slots, [CLS] and [SEP] included)."""
     masks = [np.asarray(table.mask).reshape(-1, table.mask.shape[-1])]
     if ground is not None:
         masks.append(np.asarray(ground.mask).reshape(-1, ground.mask.shape[-1]))
