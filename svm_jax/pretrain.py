@@ -49,8 +49,8 @@ class Grounding(NamedTuple):
 
 def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: str, max_len: int):
     """The demonstrations' grounding instructions (``svm_jax.data.grounding``), encoded
-    once by the frozen instruction encoder: a ``Grounding`` over the episodes of
-    ``meta``; None for ``per_episode`` 0."""
+    once by the frozen instruction encoder and cut to their longest (``trim_text``): a
+    ``Grounding`` over the episodes of ``meta``; None for ``per_episode`` 0."""
     from svm_jax.agent import instruction_table
     from svm_jax.data import grounding
 
@@ -59,27 +59,22 @@ def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: s
     texts, objects = grounding.instructions(meta, per_episode, seed, style)
     tab = instruction_table(text, texts, max_len)
     n = len(meta["instructions"])
-    return Grounding(
+    return trim_text(Grounding(
         tab.tokens.reshape(n, per_episode, *tab.tokens.shape[1:]),
         tab.mask.reshape(n, per_episode, -1),
         jnp.asarray(objects),
-    )
+    ))  # fmt: skip
 
 
-def trim_text(table: Any, ground: Grounding | None = None) -> tuple[Any, Grounding | None]:
-    """An instruction table (``agent.Instructions``) and grounding cut to the longest
-    instruction's token count: the padding past it is masked everywhere the policy reads
-    text, so this changes no output, only the cost of every cross-attention to it (the
-    tiny run's push instructions take 10-12 of the 48 slots, [CLS] and [SEP] included)."""
-    masks = [np.asarray(table.mask).reshape(-1, table.mask.shape[-1])]
-    if ground is not None:
-        masks.append(np.asarray(ground.mask).reshape(-1, ground.mask.shape[-1]))
-    valid = np.concatenate(masks) > 0.5
-    n = max(int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1, 1)
-    table = table._replace(tokens=table.tokens[:, :n], mask=table.mask[:, :n])
-    if ground is not None:
-        ground = ground._replace(tokens=ground.tokens[..., :n, :], mask=ground.mask[..., :n])
-    return table, ground
+def trim_text(table: Any) -> Any:
+    """An instruction table (``agent.Instructions``, tokens [..., L, d], mask [..., L]) or
+    a ``Grounding`` cut to its longest instruction's token count. The padding past it is
+    masked everywhere the policy reads text, so this changes no output, only the cost of
+    every cross-attention to it (the tiny run's push instructions take 10-12 of the 48
+    slots, [CLS] and [SEP] included)."""
+    valid = np.asarray(table.mask).reshape(-1, table.mask.shape[-1]) > 0.5
+    n = int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1
+    return table._replace(tokens=table.tokens[..., :n, :], mask=table.mask[..., :n])
 
 
 class BCBatch(NamedTuple):

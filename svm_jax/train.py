@@ -444,7 +444,7 @@ def phase_pretrain(run: Run, text) -> dict:
         text, meta, t.bc_grounding, cfg.seed,
         cfg.env.paraphrase if cfg.env.paraphrase != "heldout" else "canonical", cfg.text.max_len,
     )  # fmt: skip
-    table, ground = pretrain.trim_text(table, ground)
+    table = pretrain.trim_text(table)  # not in DAgger: its tables change by round
     stats = normalize.statistics(data)  # a function of the demonstrations: same on resume
     normalize.save(run.root / "normalization.json", stats)
     g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))

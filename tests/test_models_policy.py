@@ -325,7 +325,7 @@ def test_trimmed_text_changes_no_output_and_keeps_the_longest_instruction(inputs
     mask = mask.at[1, 3:].set(0.0)  # instruction 1 is shorter; 0 sets the length
     n_valid = int(np.flatnonzero(np.asarray(mask[0])).max()) + 1
     table = Instructions(tokens, mask, jnp.zeros((B, 4)))
-    trimmed, _ = pretrain.trim_text(table)
+    trimmed = pretrain.trim_text(table)
     assert trimmed.tokens.shape[1] == n_valid < tokens.shape[1]
     full = _encode_fn()(_split("mamba")[1], obs, tokens, mask, Gates.make(), prev)
     cut = _encode_fn()(_split("mamba")[1], obs, trimmed.tokens, trimmed.mask, Gates.make(), prev)

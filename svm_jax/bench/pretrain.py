@@ -118,7 +118,7 @@ def main(argv: list[str]) -> None:
 def _fused_count(cfg: config_lib.Config) -> int:
     n = (cfg.env.image_size // cfg.model.vit_patch) ** 2
     k = cfg.env.max_objects
-    return 2 * n + k + (k * k if getattr(cfg.model, "pair_tokens", True) else 0)
+    return 2 * n + k + (k * k if cfg.model.pair_tokens else 0)
 
 
 def _parts(graphdef, params, batch: pretrain.BCBatch, reps: int, common: dict) -> None:

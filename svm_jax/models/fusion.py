@@ -1,9 +1,9 @@
 """Cross-modal fusion (eq. 4) and the per-step decoder input x_t.
 
 Tokens X = [V_RGB (N) | V_Depth (N) | O (K) | E_P (K*K)] (E_P only with
-``pair_tokens``: ``ModelConfig.pair_tokens``), each modality projected to d and tagged with a learned type embedding (grid tokens also share a
-learned 2-D position embedding). O are object tokens: slot k's box token E_B,
-the mean of its pair tokens E_P(k, .), and the RGB and depth features pooled inside
+``ModelConfig.pair_tokens``), each modality projected to d and tagged with a learned
+type embedding (grid tokens also share a learned 2-D position embedding). O are object
+tokens: slot k's box token E_B, the mean of its pair tokens E_P(k, .), and the RGB and depth features pooled inside
 its box (RoIAlign on the ViT grid, on the image's pixels, which keeps the object's
 colour that the coarse grid blurs, and on the ResNet map: ``geometry.roi_align``), as a
 detector's crop would give them. H = Attn(X, T): pre-LN blocks of masked
@@ -193,7 +193,7 @@ class Fusion(nnx.Module):
         proprio_dim: int,
         action_dim: int,
         alpha_geo: float,
-        pair_tokens: bool = True,
+        pair_tokens: bool,
         rngs: nnx.Rngs,
     ):
         init = nnx.initializers.normal(0.02)
