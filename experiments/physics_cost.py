@@ -4,7 +4,7 @@
         [--variants hand,arm] [--split seen] [--preset tiny]
 
 For each variant (``EnvConfig.collide``; ``arm`` also restores the previous 6 solver
-iterations) it reports the geom pairs MJX lists and collides every substep (before
+iterations; ``cap<k>``: the preset's model with ``max_geom_pairs`` k) it reports the geom pairs MJX lists and collides every substep (before
 and after its ``max_geom_pairs`` cap per collision-function group), the contact slots
 the solver sees, and ``python -m svm_jax.bench env``'s state-mode (physics-only)
 rows at each batch size. Writes experiments/results/physics_cost_<preset>.md / .csv.
@@ -28,10 +28,15 @@ import provenance  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
 from svm_jax.bench import env as bench_env  # noqa: E402
+from svm_jax.config import get_preset  # noqa: E402
 from svm_jax.env import scene, tabletop  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
-VARIANTS = {"hand": {}, "arm": {"collide": "arm", "solver_iterations": 6}}
+VARIANTS = {
+    "hand": {},
+    "arm": {"collide": "arm", "solver_iterations": 6},
+    **{f"cap{k}": {"max_geom_pairs": k} for k in (4, 6, 8, 12)},
+}
 
 
 def pair_counts(cfg, split: str) -> dict[str, int]:
@@ -88,7 +93,8 @@ def main() -> None:
     cols = list(rows[0])
     md = [provenance.header("Physics cost per collision model", args.preset),
           f"- split {args.split}; hand: the hand's capsules and the finger pads collide "
-          "(EnvConfig default); arm: every link's capsule, 6 solver iterations (the "
+          f"(EnvConfig default), the preset's cap of {get_preset(args.preset).env.max_geom_pairs} pairs per "
+          "collision group unless a cap<k> variant sets k; arm: every link's capsule, 6 solver iterations (the "
           f"previous model); {args.steps} control steps x {env.cfg.substeps} substeps of "
           "random actions, state observations, median of "
           f"{args.reps} timed runs after a warm-up (`svm_jax.bench env`)", "",
