@@ -99,7 +99,10 @@ class EnvConfig:
     max_contact_points: int = 64
     """MJX contact cap (deepest kept); see BUILD_NOTES.md for the cost."""
     max_geom_pairs: int = 12
-    """MJX broad-phase cap per collision-function group (nearest pairs kept)."""
+    """MJX broad-phase cap per collision-function group: only the pairs with the nearest
+    bounding spheres are collided, and a group costs what its cap does. 8 misses none of
+    the noisy expert's contacts on the five families; with high distractors 8 misses 2.4 %
+    of the box-box ones and 12 one in 2805 (``experiments/broadphase_cap.py``)."""
     obs_mode: str = "full"
     """full (images + primitives) | state (one vector, for brax's PPO)."""
     task_bank_size: int = 512
@@ -442,13 +445,16 @@ class Config:
 
 
 TINY = Config(
-    env=EnvConfig(families="push"),
-    train=TrainConfig(demo_episodes=128, demo_noise=0.3, bc_steps=1000),
+    env=EnvConfig(families="push", episode_steps=128, max_geom_pairs=8),
+    train=TrainConfig(demo_episodes=128, demo_noise=0.3, bc_steps=1000, ckpt_every=100),
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
 demonstrations and 1000 pretraining steps, the smallest setting measured to learn on
-2 CPU cores (BUILD_NOTES, Training and evaluation); ``--env.families ""`` trains on all
-five families."""
+2 CPU cores (BUILD_NOTES, Training and evaluation), in 128-step episodes (a trained
+policy's pushes end by step 128 in 25 of the 26 it solves in 160), 8 pairs collided
+per MJX collision group (none of the expert's contacts missed on its tasks) and a
+checkpoint every 100 steps; ``--env.families ""`` trains on all five families (give
+them ``--env.episode_steps 160``)."""
 
 PRESETS: dict[str, Config] = {
     "tiny": TINY,
