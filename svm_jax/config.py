@@ -101,8 +101,8 @@ class EnvConfig:
     max_geom_pairs: int = 12
     """MJX broad-phase cap per collision-function group: only the pairs with the nearest
     bounding spheres are collided, and a group costs what its cap does. 8 misses none of
-    the noisy expert's contacts on the five families; with high distractors 8 misses 2.4 %
-    of the box-box ones and 12 one in 2805 (``experiments/broadphase_cap.py``)."""
+    the noisy expert's contacts on the five families; with high distractors 8 misses 55
+    of 2830 box-box contacts (pair-steps) and 12 misses 3 (``experiments/broadphase_cap.py``)."""
     obs_mode: str = "full"
     """full (images + primitives) | state (one vector, for brax's PPO)."""
     task_bank_size: int = 512

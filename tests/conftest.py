@@ -18,6 +18,21 @@ os.environ.setdefault("SVM_JAX_COMPILE_CACHE", "off")
 
 import pytest  # noqa: E402
 
+SHARED = {"test_expert_demos.py": "expert_demos", "test_train.py": "expert_demos",
+          "test_cotrl_clipscore.py": "expert_demos"}  # fmt: skip
+"""Modules that share a costly session fixture (``expert_demos``: minutes of MJX
+compiling and rendering): one pytest-xdist worker runs them, so it is built once."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Each module is one pytest-xdist group (``--dist loadgroup``), the modules of
+    ``SHARED`` one group together: a worker runs a module whole, and session fixtures
+    are built once per worker that needs them."""
+    for item in items:
+        name = item.path.name
+        item.add_marker(pytest.mark.xdist_group(SHARED.get(name, name)))
+
+
 ENV_OVERRIDES = dict(obs_mode="state", task_bank_size=16, families="")
 """The shared env: state observations (no rendering in the compiled step), a small bank,
 every task family (the tiny preset trains on push alone)."""
