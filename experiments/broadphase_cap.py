@@ -17,7 +17,6 @@ experiments/results/broadphase_cap_<preset>_<families>.md / .csv.
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import sys
 from pathlib import Path
@@ -34,6 +33,7 @@ import numpy as np  # noqa: E402
 import provenance  # noqa: E402
 from mujoco.mjx._src import collision_driver as cd  # noqa: E402
 
+from svm_jax import report  # noqa: E402
 from svm_jax.config import get_preset  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
@@ -134,14 +134,9 @@ def main() -> None:
           f"{args.noise} (expert success {100 * succ.mean():.1f} %); at every control step "
           "each capped group's candidate pairs are all collided; a pair-step in contact is "
           "missed at cap k when k pairs of its group have nearer bounding spheres "
-          "(planes are never capped)", "",
-          "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip
-    md += ["| " + " | ".join(str(r[k]) for k in cols) + " |" for r in rows]
+          "(planes are never capped)", "", *report.markdown_table(cols, rows)]  # fmt: skip
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
-    with open(f"{stem}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        w.writerows(rows)
+    report.write_csv(f"{stem}.csv", rows)
     print("\n".join(md))
 
 

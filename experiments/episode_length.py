@@ -80,8 +80,7 @@ def main() -> None:
           f"- run `{root}`: its policy rolled out for {args.steps} steps on the seen split's "
           f"eval bank (seed {cfg.seed}, the final evaluation's episodes), its demonstrations "
           f"recorded in {t_demo}-step episodes; success [Wilson 95 %]", "",
-          "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip
-    md += ["| " + " | ".join(r) + " |" for r in rows]
+          *report.markdown_table(cols, rows)]  # fmt: skip
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

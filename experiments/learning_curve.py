@@ -103,9 +103,7 @@ def main() -> None:
           f"`{work}` to each step count, resumed from the previous; each policy rolled out "
           f"alone on {args.episodes} episodes of the seen split's eval bank (seed "
           f"{cfg.seed}, {cfg.env.episode_steps} steps), no CoT-RL; success [Wilson 95 %], "
-          "spatial error mean ± 95 % Student-t", "",
-          "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip
-    md += ["| " + " | ".join(r) + " |" for r in rows]
+          "spatial error mean ± 95 % Student-t", "", *report.markdown_table(cols, rows)]  # fmt: skip
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

@@ -13,7 +13,6 @@ rows at each batch size. Writes experiments/results/physics_cost_<preset>.md / .
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import jax  # noqa: E402
 import provenance  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
+from svm_jax import report  # noqa: E402
 from svm_jax.bench import env as bench_env  # noqa: E402
 from svm_jax.config import get_preset  # noqa: E402
 from svm_jax.env import scene, tabletop  # noqa: E402
@@ -98,13 +98,9 @@ def main() -> None:
           f"previous model); {args.steps} control steps x {env.cfg.substeps} substeps of "
           "random actions, state observations, median of "
           f"{args.reps} timed runs after a warm-up (`svm_jax.bench env`)", "",
-          "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip
-    md += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
+          *report.markdown_table(cols, rows)]  # fmt: skip
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
-    with open(f"{stem}.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=cols)
-        w.writeheader()
-        w.writerows(rows)
+    report.write_csv(f"{stem}.csv", rows)
     print("\n".join(md))
 
 

@@ -153,3 +153,24 @@ def header(title: str, preset: str, argv: list[str] | None = None) -> str:
              f"- device: {device()}", f"- commit: {commit()}",
              f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def markdown_table(cols: list[str], rows: list) -> list[str]:
+    """A markdown table's lines: header, rule and one line per row; a row is a dict
+    keyed by ``cols`` or a sequence in their order."""
+    cells = lambda r: [r[c] for c in cols] if isinstance(r, dict) else list(r)
+    return ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols),
+            *("| " + " | ".join(str(x) for x in cells(r)) + " |" for r in rows)]  # fmt: skip
+
+
+def write_csv(path: str | Path, rows: list[dict]) -> None:
+    """``rows`` (dicts with the same keys) as a CSV with a header line."""
+    import csv
+
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)

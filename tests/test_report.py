@@ -1,5 +1,5 @@
 """svm_jax.report: Wilson intervals for success rates, Student-t for means, against scipy;
-the generated provenance header of result files."""
+the generated provenance header of result files; the table writers."""
 
 from __future__ import annotations
 
@@ -100,3 +100,15 @@ def test_paired_bootstrap_matches_the_normal_interval_of_a_large_paired_sample()
     assert hi == pytest.approx(d.mean() + half, abs=0.005)
     two = report.paired_bootstrap(np.stack([a, a], 1), np.stack([b, a], 1), n_boot=100)
     assert two[0] == pytest.approx(d.mean() / 2)
+
+
+def test_markdown_table_and_csv_write_the_same_rows(tmp_path):
+    import csv
+
+    rows = [{"cap": 8, "missed": 0}, {"cap": 4, "missed": 13}]
+    lines = report.markdown_table(["cap", "missed"], rows)
+    assert lines == ["| cap | missed |", "|---|---|", "| 8 | 0 |", "| 4 | 13 |"]
+    assert report.markdown_table(["a", "b"], [("x", 1.5)])[2] == "| x | 1.5 |"
+    report.write_csv(tmp_path / "t.csv", rows)
+    back = list(csv.DictReader(open(tmp_path / "t.csv")))
+    assert back == [{"cap": "8", "missed": "0"}, {"cap": "4", "missed": "13"}]
