@@ -100,9 +100,8 @@ class EnvConfig:
     """MJX contact cap (deepest kept); see BUILD_NOTES.md for the cost."""
     max_geom_pairs: int = 12
     """MJX broad-phase cap per collision-function group: only the pairs with the nearest
-    bounding spheres are collided, and a group costs what its cap does. 8 misses none of
-    the noisy expert's contacts on the five families; with high distractors 8 misses 55
-    of 2830 box-box contacts (pair-steps) and 12 misses 3 (``experiments/broadphase_cap.py``)."""
+    bounding spheres are collided, and a group costs what its cap does. What a cap misses
+    is measured by ``experiments/broadphase_cap.py`` (BUILD_NOTES, The world)."""
     obs_mode: str = "full"
     """full (images + primitives) | state (one vector, for brax's PPO)."""
     task_bank_size: int = 512
@@ -450,10 +449,9 @@ TINY = Config(
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
 demonstrations and 1000 pretraining steps, the smallest setting measured to learn on
-2 CPU cores (BUILD_NOTES, Training and evaluation), in 128-step episodes (a trained
-policy's pushes end by step 128 in 25 of the 26 it solves in 160), 8 pairs collided
-per MJX collision group (none of the expert's contacts missed on its tasks) and a
-checkpoint every 100 steps; ``--env.families ""`` trains on all five families (give
+2 CPU cores (BUILD_NOTES, Training and evaluation), in 128-step episodes
+(``experiments/results/episode_length_tiny.md``) with 8 pairs collided per MJX
+collision group (``broadphase_cap_tiny_*.md``) and a checkpoint every 100 steps; ``--env.families ""`` trains on all five families (give
 them ``--env.episode_steps 160``)."""
 
 PRESETS: dict[str, Config] = {
