@@ -86,6 +86,16 @@ def policy_actor(
     return _policy_act(graphdef), carry0
 
 
+@functools.cache
+def mixed_actor(env: Any, graphdef: nnx.GraphDef) -> rollout.ActFn:
+    """The policy (``policy_actor``'s act), the scripted expert and random in ONE actor
+    (``rollout.mixture``), one per (env, graphdef): DAgger's rounds (beta ** i) and an
+    evaluation's policy (beta 0), expert (beta 1) and random rows all run the rollout
+    compiled once for it; the carry is ``rollout.mixture_carry(beta, policy_actor(...)[1],
+    expert.init(), random)``."""
+    return rollout.mixture(_policy_act(graphdef), expert_actor(env)[0])
+
+
 def ensemble_carry(h: int, action_dim: int = 7) -> tuple:
     """``ensemble_step``'s initial carry: (weighted sums [h, A], step []); () for h = 1."""
     if h == 1:

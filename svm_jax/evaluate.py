@@ -52,17 +52,6 @@ from svm_jax.report import fmt, fmt_rate  # noqa: E402
 # --------------------------------------------------------------------------- rollouts
 
 
-def run_actor(
-    env: Any, actor: tuple, episodes: int, batch: int, seed: int, steps: int, variant: Any = None
-) -> dict:
-    """Per-episode success, spatial_error_cm, subtasks, n_subtasks, bank_index (numpy)."""
-    from svm_jax.data import demos
-
-    batch = min(batch, episodes)
-    return demos.generate(env, episodes, batch, seed, steps, record_obs=False, progress=False,
-                          actor=actor, variant=variant)  # fmt: skip
-
-
 SCALARS = ("success", "spatial_error_cm", "subtasks", "n_subtasks", "bank_index")
 
 
@@ -73,31 +62,28 @@ def _steps(env: Any, split: str) -> int:
 class Evaluator:
     """Rolls the run's policy, the expert and a random policy out under conditions.
 
-    Per split there are two compiled rollouts, the policy's (rendering on) and the
-    reference one (expert and random in one program, state observations); the
-    conditions of a split (distractors, depth noise, paraphrases) are
-    ``tabletop.Variant`` inputs of those programs, and checkpoints and instruction
-    tables are inputs of the policy's, so nothing recompiles between conditions
-    or pooled seeds.
+    Per split there is one compiled rollout: the policy, the expert and random in one
+    actor (``agent.mixed_actor``: ``rollout.mixture``'s beta 0, beta 1 and random
+    rows), the program DAgger's rounds run too (a persistent-cache hit after them).
+    The conditions of a split (distractors, depth noise, paraphrases) are
+    ``tabletop.Variant`` inputs of it, and checkpoints and instruction tables are
+    carry inputs, so nothing recompiles between conditions, rows or pooled seeds.
     """
 
     def __init__(self, cfg: Config, text: Any, policies: list[tuple[Any, Any]], episodes: int):
         self.cfg, self.text, self.policies, self.episodes = cfg, text, policies, episodes
-        self._envs: dict[str, tuple[Any, Any]] = {}
-        self._refs: dict[str, tuple] = {}
+        self._envs: dict[str, Any] = {}
 
     bank: Any = None
     """A task bank to use for every condition instead of the split's sampled ones."""
 
-    def envs(self, split: str) -> tuple[Any, Any]:
-        """(rendering, state-only) envs of a split, built once, on the run seed's "eval"
-        task bank (the same bank in both)."""
+    def env(self, split: str) -> Any:
+        """The split's env, built once, on the run seed's "eval" task bank."""
         from svm_jax.env import tabletop
 
         if split not in self._envs:
-            make = lambda **o: tabletop.make(split, cfg=self.cfg.env, seed=self.cfg.seed,
-                                             role="eval", **o)  # fmt: skip
-            self._envs[split] = (make(), make(obs_mode="state"))
+            self._envs[split] = tabletop.make(split, cfg=self.cfg.env, seed=self.cfg.seed,
+                                              role="eval")  # fmt: skip
         return self._envs[split]
 
     def condition(self, split: str, gif: int = 0, **overrides: Any) -> dict[str, dict]:
@@ -106,10 +92,11 @@ class Evaluator:
         camera frames of its first ``gif`` episodes under "frames"."""
         from svm_jax import agent
         from svm_jax.data import demos
-        from svm_jax.env import tabletop
+        from svm_jax.env import expert as expert_lib
+        from svm_jax.env import rollout, tabletop
 
         b, seed = self.cfg.train.eval_batch, self.cfg.seed
-        env, plain = self.envs(split)
+        env = self.env(split)
         if self.bank is None:
             bank, variant = env.condition(**overrides)
         else:
@@ -118,21 +105,27 @@ class Evaluator:
                                                 if k in tabletop.NOISE_FIELDS})  # fmt: skip
         steps = _steps(env, split)
         table = agent.instruction_table(self.text, bank.instructions, self.cfg.text.max_len)
+        ex0 = expert_lib.init()
+
+        def roll(graphdef, learner0, beta, random=False, keep_obs=False):
+            act = agent.mixed_actor(env, graphdef)
+            c0 = rollout.mixture_carry(beta, learner0, ex0, random)
+            res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
+                                 progress=False, actor=(act, c0), variant=variant)  # fmt: skip
+            if keep_obs:
+                res["frames"] = res["rgb"][:gif]
+            return {k: v for k, v in res.items() if k in SCALARS or k == "frames"}
+
         runs = []
         for i, (g, p) in enumerate(self.policies):
-            record = gif > 0 and i == 0
-            res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
-                                 record_obs=record, progress=False,
-                                 actor=agent.policy_actor(g, p, table), variant=variant)  # fmt: skip
-            if record:
-                res["frames"] = res["rgb"][:gif]
-            runs.append({k: v for k, v in res.items() if k in SCALARS or k == "frames"})
+            runs.append(
+                roll(g, agent.policy_actor(g, p, table)[1], 0.0, keep_obs=gif > 0 and i == 0)
+            )
         out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}}
-        if split not in self._refs:  # one reference act function per env: one compile
-            self._refs[split] = agent.reference_actor(plain)
-        act, ex0, rand0 = self._refs[split]
-        for name, c0 in (("expert", ex0), ("random", rand0)):
-            out[name] = run_actor(plain, (act, c0), self.episodes, b, seed, steps, variant)
+        g, p = self.policies[0]  # the references' learner carry: shapes only, never run
+        pol0 = agent.policy_actor(g, p, table)[1]
+        out["expert"] = roll(g, pol0, 1.0)
+        out["random"] = roll(g, pol0, 0.0, random=True)
         return out
 
 

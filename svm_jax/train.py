@@ -487,7 +487,7 @@ def _dagger_round(run: Run, env, act, carry0, r: int) -> None:
     cfg, t = run.cfg, run.cfg.train
     out = run.root / "dagger" / f"round_{r}"
     done, on_chunk = _saved_chunks(out / "parts")
-    data = demos.generate(env, t.dagger_episodes, min(t.demo_batch, t.dagger_episodes),
+    data = demos.generate(env, t.dagger_episodes, min(t.eval_batch, t.dagger_episodes),
                           cfg.seed + 7919 * r, cfg.env.episode_steps, progress=False,
                           done_chunks=done, on_chunk=on_chunk, actor=(act, carry0))  # fmt: skip
     meta = {"split": "seen", "preset": cfg.name, "seed": cfg.seed, "round": r,
@@ -553,8 +553,9 @@ def phase_dagger(run: Run, text) -> dict:
     policy's on the episodes it drove, the aggregate's size). A killed run resumes in
     the round it stopped in: a saved round is not rolled out again."""
     from svm_jax import pretrain
-    from svm_jax.agent import instruction_table, policy_actor
+    from svm_jax.agent import instruction_table, mixed_actor, policy_actor
     from svm_jax.data import demos
+    from svm_jax.env import expert as expert_lib
     from svm_jax.env import rollout, tabletop
     from svm_jax.models import build
 
@@ -573,8 +574,7 @@ def phase_dagger(run: Run, text) -> dict:
             if env is None:  # one env, actor and compiled rollout for every round
                 env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="dagger")
                 table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
-                ex_act, ex0 = demos.expert_actor(env)
-                act = rollout.mixture(policy_actor(g, params, table)[0], ex_act)
+                act, ex0 = mixed_actor(env, g), expert_lib.init()
             _, pol0 = policy_actor(g, jax.device_put(sharding.to_host(state["params"])), table)
             _dagger_round(run, env, act, rollout.mixture_carry(beta, pol0, ex0), r)
             _kill_point("dagger_rollout", r)

@@ -88,19 +88,18 @@ def test_env_role_is_kept_by_make_cache_and_condition():
     assert _entries(bank) == _entries(want)
 
 
-def test_evaluator_envs_draw_from_the_eval_bank():
-    """Building the Evaluator's envs compiles nothing; both are on the run seed's eval bank."""
+def test_evaluator_env_draws_from_the_eval_bank():
+    """Building the Evaluator's env compiles nothing; it is on the run seed's eval bank."""
     from svm_jax import evaluate
 
     cfg = get_preset("tiny")
     cfg = dataclasses.replace(cfg, seed=2, env=dataclasses.replace(cfg.env, task_bank_size=8))
     ev = evaluate.Evaluator(cfg, text=None, policies=[], episodes=1)
     for split in ("seen", "unseen"):
-        envs = ev.envs(split)
-        assert [e.role for e in envs] == ["eval", "eval"] and all(e.seed == 2 for e in envs)
+        env = ev.env(split)
+        assert env.role == "eval" and env.seed == 2 and ev.env(split) is env
         train = bank_lib.sample_bank(cfg.env, split, 8, seed=2, role="train")
-        assert not set(_entries(envs[0].bank)) & set(_entries(train))
-        assert _entries(envs[0].bank) == _entries(envs[1].bank)
+        assert not set(_entries(env.bank)) & set(_entries(train))
 
 
 def test_no_chain_pushes_an_object_resting_on_another():

@@ -31,8 +31,10 @@ def mixed(state_env):
     ex_act, ex0 = demos.expert_actor(state_env)
     run = jax.jit(rollout.make_rollout(state_env, rollout.mixture(learner, ex_act), STEPS))
     keys = jax.random.split(jax.random.key(1), WORLDS)
-    carry = lambda b: rollout.mixture_carry(b, jnp.zeros(()), ex0)
+    carry = lambda b, r=False: rollout.mixture_carry(b, jnp.zeros(()), ex0, r)
     out = {b: jax.tree.map(np.asarray, run(keys, carry(b))[1]) for b in (1.0, 0.0, 0.5)}
+    out["random"] = jax.tree.map(np.asarray, run(keys, carry(1.0, True))[1])
+    assert run._cache_size() == 1  # every row, one program
     return keys, ex_act, w, out
 
 
@@ -75,7 +77,18 @@ def test_mixture_executes_the_expert_at_beta_1_and_the_learner_at_beta_0(mixed):
         np.testing.assert_allclose(half.executed[b], own_half[b], atol=1e-5)
 
 
-@pytest.mark.parametrize("beta", [1.0, 0.0])
+def test_the_random_row_executes_uniform_actions_labelled_by_the_expert(mixed):
+    _, _, w, out = mixed
+    rand = out["random"]
+    assert np.all(rand.action.followed == 0) and np.abs(rand.action.executed).max() <= 1.0
+    own = np.tanh(np.einsum("ad,btd->bta", w, rand.obs))
+    assert np.abs(rand.action.executed - own).min(axis=-1).max() > 0  # not the learner's
+    a = rand.action.executed.reshape(-1, 7)
+    assert np.abs(a.mean(0)).max() < 0.3 and 0.2 < a.var(0).min()  # uniform: var 1/3
+    assert np.abs(rand.action.executed - rand.action.label).max() > 0.1
+
+
+@pytest.mark.parametrize("beta", [1.0, 0.0, "random"])
 def test_labels_are_the_experts_action_at_the_recorded_states(mixed, env_fns, beta):
     keys, ex_act, _, out = mixed
     traj = out[beta]

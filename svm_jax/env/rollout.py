@@ -100,18 +100,25 @@ def make_rollout(
 
 class MixCarry(NamedTuple):
     """``mixture``'s carry: beta [], the episode's coin [] (< 0 until its first step
-    draws it, then in [0, 1)), the learner's and the expert's carries."""
+    draws it, then in [0, 1)), the learner's and the expert's carries, and random []
+    (1: the episode executes uniform random actions instead)."""
 
     beta: jax.Array
     coin: jax.Array
     learner: Any
     expert: Any
+    random: jax.Array = jnp.float32(0.0)
 
 
-def mixture_carry(beta: float | jax.Array, learner0: Any, expert0: Any) -> MixCarry:
-    """``mixture``'s initial carry for one environment: beta is an input of the compiled
-    rollout, so every round of DAgger (beta_i = beta ** i) runs the same program."""
-    return MixCarry(jnp.float32(beta), jnp.float32(-1.0), learner0, expert0)
+def mixture_carry(
+    beta: float | jax.Array, learner0: Any, expert0: Any, random: bool = False
+) -> MixCarry:
+    """``mixture``'s initial carry for one environment: beta (and random) are inputs of
+    the compiled rollout, so every round of DAgger (beta_i = beta ** i) and every row
+    of an evaluation (learner: beta 0, expert: beta 1, random) runs the same program."""
+    return MixCarry(
+        jnp.float32(beta), jnp.float32(-1.0), learner0, expert0, jnp.float32(float(random))
+    )
 
 
 def mixture(learner: ActFn, expert: ActFn) -> ActFn:
@@ -123,18 +130,29 @@ def mixture(learner: ActFn, expert: ActFn) -> ActFn:
     per step: an episode is then driven by one actor throughout, so the learner's
     episodes are its own closed-loop rollouts (their success is the learner's) and its
     recurrent state, previous-action input and chunk ensemble see the history it made.
-    beta = 1 executes the expert in every episode, beta = 0 the learner in every one.
-    The carry is a ``MixCarry`` (``mixture_carry``).
+    beta = 1 executes the expert in every episode, beta = 0 the learner in every one;
+    ``random`` executes uniform actions in [-1, 1]^7 (the tables' lower reference).
+    The carry is a ``MixCarry`` (``mixture_carry``). Where beta >= 1 or random, the
+    learner is not run (a ``lax.cond`` on the batch-wide carry fields; its action is
+    zeros and its carry unchanged), so the expert's and the random rows cost no policy
+    forward pass in the program they share with the learner's.
     """
 
     def act(state: State, carry: MixCarry, key: jax.Array) -> tuple[Labelled, MixCarry]:
         k_coin, k_learner, k_expert = jax.random.split(key, 3)
         coin = jnp.where(carry.coin < 0, jax.random.uniform(k_coin), carry.coin)
-        a_learner, c_learner = learner(state, carry.learner, k_learner)
+        skip = (carry.beta >= 1.0) | (carry.random > 0)
+        a_learner, c_learner = jax.lax.cond(
+            skip,
+            lambda: (jnp.zeros((7,), jnp.float32), carry.learner),
+            lambda: learner(state, carry.learner, k_learner),
+        )
         a_expert, c_expert = expert(state, carry.expert, k_expert)
-        followed = (coin < carry.beta).astype(jnp.float32)
+        a_random = jax.random.uniform(jax.random.fold_in(k_coin, 1), (7,), jnp.float32, -1, 1)
+        followed = ((coin < carry.beta) & (carry.random <= 0)).astype(jnp.float32)
         executed = jnp.where(followed > 0, a_expert, a_learner)
+        executed = jnp.where(carry.random > 0, a_random, executed)
         out = Labelled(executed, a_expert, followed)
-        return out, MixCarry(carry.beta, coin, c_learner, c_expert)
+        return out, MixCarry(carry.beta, coin, c_learner, c_expert, carry.random)
 
     return act
