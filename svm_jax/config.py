@@ -386,7 +386,8 @@ class TrainConfig:
     bank, labels every visited state with the expert's action, adds the episodes to the
     demonstrations and refits the policy on the aggregate."""
     dagger_episodes: int = 16
-    """Episodes rolled out per DAgger round (in batches of demo_batch worlds)."""
+    """Episodes rolled out per DAgger round, in batches of ``eval_batch`` worlds: the
+    rounds and the final evaluation run one compiled rollout (``agent.mixed_actor``)."""
     dagger_beta: float = 0.5
     """beta of round 1; round i executes the expert in an episode with probability
     beta ** i, else the policy (one coin per episode: ``rollout.mixture`` says why)."""
@@ -397,7 +398,8 @@ class TrainConfig:
     eval_episodes: int = 64
     """Episodes per split in the run's final evaluation (64: a Wilson interval of at most
     +-12 points, narrow enough to tell a policy at 15 % from random's 0-2 %)."""
-    eval_batch: int = 32
+    eval_batch: int = 16
+    """Worlds per batched evaluation (and DAgger) rollout."""
     ckpt_every: int = 50
     """Checkpoint interval in steps of the current phase (resume loses at most this many)."""
     log_every: int = 10
@@ -444,15 +446,21 @@ class Config:
 
 
 TINY = Config(
-    env=EnvConfig(families="push", episode_steps=128, max_geom_pairs=8),
-    train=TrainConfig(demo_episodes=128, demo_noise=0.3, bc_steps=1000, ckpt_every=100),
+    env=EnvConfig(
+        families="push", episode_steps=128, max_geom_pairs=8, physics_dt=0.01, substeps=5
+    ),
+    train=TrainConfig(
+        demo_episodes=128, demo_noise=0.3, bc_steps=500, dagger_rounds=1, ckpt_every=100
+    ),
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
-demonstrations and 1000 pretraining steps, the smallest setting measured to learn on
-2 CPU cores (BUILD_NOTES, Training and evaluation), in 128-step episodes
-(``experiments/results/episode_length_tiny.md``) with 8 pairs collided per MJX
-collision group (``broadphase_cap_tiny_*.md``) and a checkpoint every 100 steps; ``--env.families ""`` trains on all five families (give
-them ``--env.episode_steps 160``)."""
+demonstrations, 500 pretraining steps (``experiments/results/learning_curve_tiny.md``:
+the same success as 1000) and one DAgger round, in 128-step episodes
+(``episode_length_tiny.md``) of 5 physics steps of 10 ms (the expert pushes as well as
+at 10 x 5 ms in half the time, ``expert_tiny_push_dt{5,10}ms.md``; it fails grasps,
+``expert_tiny_substeps5.md``) with 8 pairs collided per MJX collision group
+(``broadphase_cap_tiny_*.md``) and a checkpoint every 100 steps. All five families:
+``--env.families "" --env.physics_dt 0.005 --env.substeps 10 --env.episode_steps 160``."""
 
 PRESETS: dict[str, Config] = {
     "tiny": TINY,

@@ -157,8 +157,8 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
     tmp_path, prepared, cache
 ):
     """python -m svm_jax.evaluate end to end on a pretrained run: Tables 1, 3, 4, 5 with
-    policy / expert / random rows; the 9 env conditions run on 6 compiled rollouts
-    (policy and reference per split), not 18 (slow: 6 MJX compiles, minutes on 2 cores)."""
+    policy / expert / random rows; the 9 env conditions x 3 rows run on 3 compiled
+    rollouts (one per split: ``agent.mixed_actor``), not 27 (slow: 3 MJX compiles)."""
     from svm_jax import evaluate
     from svm_jax.data import demos
 
@@ -171,7 +171,7 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
     demos._ROLLOUTS.clear()
     evaluate.main(["--run", str(run), "--episodes", "2"])
     compiled = [fn._cache_size() for _, _, fn in demos._ROLLOUTS.values()]
-    assert len(compiled) == 6 and all(n == 1 for n in compiled), compiled
+    assert len(compiled) == 3 and all(n == 1 for n in compiled), compiled
     for t, conditions in (("1", 3), ("4", 4), ("5", 2)):
         rows = list(csv.DictReader(open(run / "eval" / f"table{t}.csv")))
         assert [x["policy"] for x in rows] == ["policy", "expert", "random"]
@@ -191,7 +191,7 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
 
 def test_dagger_settings_are_validated_naming_the_field():
     tiny = config_lib.get_preset("tiny")
-    assert tiny.train.dagger_rounds == 0 and config_lib.PRESETS["paper"].train.dagger_rounds == 0
+    assert tiny.train.dagger_rounds == 1 and config_lib.PRESETS["paper"].train.dagger_rounds == 0
     cfg = config_lib.apply_overrides(tiny, ["train.dagger_rounds=2", "train.dagger_beta=0.25"])
     assert cfg.train.dagger_rounds == 2 and cfg.train.dagger_beta == 0.25
     for item in ("train.dagger_rounds=-1", "train.dagger_beta=1.5", "train.dagger_beta=-0.1",
