@@ -47,10 +47,14 @@ class Grounding(NamedTuple):
     objects: jax.Array
 
 
-def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: str, max_len: int):
+def grounding_table(
+    text: Any, meta: dict, per_episode: int, seed: int, style: str, max_len: int,
+    length: int | None = None,
+):  # fmt: skip
     """The demonstrations' grounding instructions (``svm_jax.data.grounding``), encoded
-    once by the frozen instruction encoder and cut to their longest (``trim_text``): a
-    ``Grounding`` over the episodes of ``meta``; None for ``per_episode`` 0."""
+    once by the frozen instruction encoder and cut to their longest (or ``length``:
+    ``trim_text``): a ``Grounding`` over the episodes of ``meta``; None for
+    ``per_episode`` 0."""
     from svm_jax.agent import instruction_table
     from svm_jax.data import grounding
 
@@ -63,17 +67,20 @@ def grounding_table(text: Any, meta: dict, per_episode: int, seed: int, style: s
         tab.tokens.reshape(n, per_episode, *tab.tokens.shape[1:]),
         tab.mask.reshape(n, per_episode, -1),
         jnp.asarray(objects),
-    ))  # fmt: skip
+    ), length)  # fmt: skip
 
 
-def trim_text(table: Any) -> Any:
+def trim_text(table: Any, length: int | None = None) -> Any:
     """An instruction table (``agent.Instructions``, tokens [..., L, d], mask [..., L]) or
-    a ``Grounding`` cut to its longest instruction's token count. The padding past it is
-    masked everywhere the policy reads text, so this changes no output, only the cost of
-    every cross-attention to it (the tiny run's push instructions take 10-12 of the 48
-    slots, [CLS] and [SEP] included)."""
+    a ``Grounding`` cut to its longest instruction's token count, or to ``length`` where
+    that is at least as long (so DAgger's refit runs pretraining's compiled step). The
+    padding past it is masked everywhere the policy reads text, so this changes no
+    output, only the cost of every cross-attention to it (the tiny run's push
+    instructions take 10-12 of the 48 slots, [CLS] and [SEP] included)."""
     valid = np.asarray(table.mask).reshape(-1, table.mask.shape[-1]) > 0.5
     n = int(np.flatnonzero(valid.any(0)).max(initial=0)) + 1
+    if length is not None and n <= length <= table.mask.shape[-1]:
+        n = length
     return table._replace(tokens=table.tokens[..., :n, :], mask=table.mask[..., :n])
 
 

@@ -258,7 +258,10 @@ def env_for(cfg: Config, split: str = "seen", seed: int | None = None, **overrid
 
 def phase_demos(run: Run, demos_from: str = "") -> dict:
     """Expert demonstrations on the seen split; chunks are saved as they finish."""
+    from svm_jax.agent import mixed_actor, stand_in_learner
     from svm_jax.data import demos
+    from svm_jax.env import expert as expert_lib
+    from svm_jax.env import rollout
 
     cfg, out = run.cfg, run.root / "demos"
     if demos_from:
@@ -286,9 +289,14 @@ def phase_demos(run: Run, demos_from: str = "") -> dict:
         bar.set_postfix(success=f"{chunk['success'].mean():.2f}")
         _kill_point("demos", i)
 
+    # the expert through the policy's mixture (beta 1, DART noise as an input): the
+    # rollout DAgger and the evaluation run, compiled once (the learner never runs here)
+    g, learner0 = stand_in_learner(cfg, len(env.bank))
+    actor = (mixed_actor(env, g), rollout.mixture_carry(1.0, learner0, expert_lib.init(),
+                                                        noise=t.demo_noise))  # fmt: skip
     data = demos.generate(env, t.demo_episodes, t.demo_batch, cfg.seed, cfg.env.episode_steps,
-                          progress=False, done_chunks=done, on_chunk=on_chunk,
-                          action_noise=t.demo_noise)  # fmt: skip
+                          progress=False, done_chunks=done, on_chunk=on_chunk, actor=actor,
+                          record_executed=False)  # fmt: skip
     bar.close()
     demos.save(out, data, env, {"split": "seen", "preset": cfg.name, "seed": cfg.seed})
     shutil.rmtree(parts)
@@ -444,7 +452,7 @@ def phase_pretrain(run: Run, text) -> dict:
         text, meta, t.bc_grounding, cfg.seed,
         cfg.env.paraphrase if cfg.env.paraphrase != "heldout" else "canonical", cfg.text.max_len,
     )  # fmt: skip
-    table = pretrain.trim_text(table)  # not in DAgger: its tables change by round
+    table = pretrain.trim_text(table)  # DAgger's refit pads its tables to these lengths
     stats = normalize.statistics(data)  # a function of the demonstrations: same on resume
     normalize.save(run.root / "normalization.json", stats)
     g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
@@ -460,7 +468,10 @@ def phase_pretrain(run: Run, text) -> dict:
 
     state, last = _loop(run, "pretrain", t.bc_steps, {"params": params, "opt": tx.init(params)},
                         step_fn)  # fmt: skip
-    return {"steps": t.bc_steps, **{k: round(v, 5) for k, v in last.items()}}
+    lengths = {"text_len": int(table.mask.shape[-1])}
+    if ground is not None:
+        lengths["ground_len"] = int(ground.mask.shape[-1])
+    return {"steps": t.bc_steps, **lengths, **{k: round(v, 5) for k, v in last.items()}}
 
 
 def _saved_chunks(parts: Path):
@@ -510,21 +521,24 @@ def _round_stats(data: dict[str, np.ndarray], beta: float) -> dict[str, float]:
 
 
 def _aggregate(run: Run, rounds: int):
-    """The demonstrations and DAgger rounds 1..rounds as one data set: (arrays, the
-    episodes' instructions, the rows to train on: the successful demonstrations (as
-    pretraining) and every relabelled episode, failed ones included, the last round)."""
+    """The demonstrations and DAgger rounds 1..rounds as one data set: (arrays, their
+    meta (instructions, scenes, on_table, families: per episode, concatenated), the rows
+    to train on: the successful demonstrations (as pretraining) and every relabelled
+    episode, failed ones included, the last round)."""
     from svm_jax.data import demos
 
     dirs = [run.root / "demos"] + [run.root / "dagger" / f"round_{r}" for r in range(1, rounds + 1)]
-    parts, texts, among, n = [], [], [], 0
+    parts, among, n = [], [], 0
+    meta: dict[str, list] = {k: [] for k in ("instructions", "scenes", "on_table", "families")}
     for i, d in enumerate(dirs):
-        data, meta = demos.load(d)
+        data, m = demos.load(d)
         rows = np.flatnonzero(data["success"] > 0) if i == 0 else np.arange(len(data["success"]))
         parts.append(data)
-        texts += meta["instructions"]
+        for k in meta:
+            meta[k] += m.get(k, [])
         among.append(n + rows)
         n += len(data["success"])
-    return demos.concat(parts), texts, np.concatenate(among), parts[-1]
+    return demos.concat(parts), meta, np.concatenate(among), parts[-1]
 
 
 def _dagger_start(run: Run, tx, params) -> tuple[dict, int]:
@@ -548,7 +562,8 @@ def phase_dagger(run: Run, text) -> dict:
     probability beta ** round, else the policy's (``rollout.mixture``), every visited
     state labelled with the expert's action, saved to dagger/round_<i>/ (process 0);
     (2) ``dagger_steps`` pretraining steps on the demonstrations and rounds 1..i, the
-    pretraining optimizer continued. Metrics: "dagger" rows for the refit (steps
+    pretraining optimizer continued, each episode's grounding instructions scored as
+    in pretraining, the text tables padded to pretraining's lengths (its program). Metrics: "dagger" rows for the refit (steps
     counted over rounds), a "dagger_round" row per round (the mixture's success, the
     policy's on the episodes it drove, the aggregate's size). A killed run resumes in
     the round it stopped in: a saved round is not rolled out again."""
@@ -564,6 +579,9 @@ def phase_dagger(run: Run, text) -> dict:
     tx = pretrain.make_optimizer(cfg)
     state, done = _dagger_start(run, tx, params)
     step = pretrain.make_bc_step(cfg, g, tx, run.mesh)
+    pre = run.root / "phases" / "pretrain.json"
+    lens = json.loads(pre.read_text()) if pre.exists() else {}
+    style = cfg.env.paraphrase if cfg.env.paraphrase != "heldout" else "canonical"
     env = act = ex0 = table = None
     summary: dict[str, Any] = {}
     for r in range(1, t.dagger_rounds + 1):
@@ -579,7 +597,7 @@ def phase_dagger(run: Run, text) -> dict:
             _dagger_round(run, env, act, rollout.mixture_carry(beta, pol0, ex0), r)
             _kill_point("dagger_rollout", r)
         sharding.barrier(f"dagger round {r}")
-        data, texts, among, last_round = _aggregate(run, r)
+        data, meta, among, last_round = _aggregate(run, r)
         m = _round_stats(last_round, beta) | {
             "aggregate_episodes": float(len(among)),
             "aggregate_steps": float(data["valid"][among].sum()),
@@ -589,15 +607,20 @@ def phase_dagger(run: Run, text) -> dict:
         if run.main:
             print(f"[dagger] round {r}: " + json.dumps({k: round(v, 4) for k, v in m.items()}),
                   flush=True)  # fmt: skip
-        unique = {x: j for j, x in enumerate(dict.fromkeys(texts))}
-        row_text = np.array([unique[x] for x in texts])  # episode row -> table row
-        tab = instruction_table(text, list(unique), cfg.text.max_len)
+        # the aggregate's tables, padded to pretraining's lengths: its compiled step again
+        tab = pretrain.trim_text(
+            instruction_table(text, meta["instructions"], cfg.text.max_len), lens.get("text_len")
+        )
+        ground = pretrain.grounding_table(
+            text, meta, t.bc_grounding, cfg.seed, style, cfg.text.max_len, lens.get("ground_len")
+        )
 
-        def step_fn(state, i, data=data, among=among, row_text=row_text, tab=tab):
+        def step_fn(state, i, data=data, among=among, tab=tab, ground=ground):
             host = demos.batch_at(data, t.bc_steps + i, t.bc_batch, t.bc_window, cfg.seed,
                                   among=among)  # fmt: skip
-            host["episode"] = row_text[host["episode"]]
-            batch = pretrain.to_batch(host, tab.tokens, tab.mask)
+            batch = pretrain.to_batch(
+                host, tab.tokens, tab.mask, ground, (cfg.seed, t.bc_steps + i)
+            )
             p, o, mb = step(state["params"], state["opt"], sharding.global_batch(batch, run.mesh))
             return {"params": p, "opt": o}, mb
 

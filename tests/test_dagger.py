@@ -31,9 +31,10 @@ def mixed(state_env):
     ex_act, ex0 = demos.expert_actor(state_env)
     run = jax.jit(rollout.make_rollout(state_env, rollout.mixture(learner, ex_act), STEPS))
     keys = jax.random.split(jax.random.key(1), WORLDS)
-    carry = lambda b, r=False: rollout.mixture_carry(b, jnp.zeros(()), ex0, r)
+    carry = lambda b, r=False, n=0.0: rollout.mixture_carry(b, jnp.zeros(()), ex0, r, n)
     out = {b: jax.tree.map(np.asarray, run(keys, carry(b))[1]) for b in (1.0, 0.0, 0.5)}
     out["random"] = jax.tree.map(np.asarray, run(keys, carry(1.0, True))[1])
+    out["dart"] = jax.tree.map(np.asarray, run(keys, carry(1.0, n=0.3))[1])  # demonstrations
     assert run._cache_size() == 1  # every row, one program
     return keys, ex_act, w, out
 
@@ -88,7 +89,15 @@ def test_the_random_row_executes_uniform_actions_labelled_by_the_expert(mixed):
     assert np.abs(rand.action.executed - rand.action.label).max() > 0.1
 
 
-@pytest.mark.parametrize("beta", [1.0, 0.0, "random"])
+def test_dart_noise_moves_the_experts_executed_motions_not_its_gripper_or_labels(mixed):
+    dart = mixed[3]["dart"].action
+    assert np.all(dart.followed == 1) and np.abs(dart.executed).max() <= 1.0
+    diff = dart.executed - dart.label
+    np.testing.assert_array_equal(diff[..., 6], 0.0)  # the gripper command: never noised
+    assert 0.15 < diff[..., :6].std() < 0.35  # N(0, 0.3^2), a little clipped
+
+
+@pytest.mark.parametrize("beta", [1.0, 0.0, "random", "dart"])
 def test_labels_are_the_experts_action_at_the_recorded_states(mixed, env_fns, beta):
     keys, ex_act, _, out = mixed
     traj = out[beta]
@@ -125,12 +134,12 @@ def test_the_aggregate_grows_by_the_rounds_valid_steps_failed_episodes_included(
         texts = [f"{d} {i}" for i in range(len(data["success"]))]
         (run.root / d / "meta.json").write_text(json.dumps({"instructions": texts}))
     before, _, among0, _ = train._aggregate(run, 0)
-    after, texts, among, last = train._aggregate(run, 1)
+    after, meta, among, last = train._aggregate(run, 1)
     assert list(among0) == [0, 2] and list(among) == [0, 2, 3, 4]
     grown = after["valid"][among].sum() - before["valid"][among0].sum()
     assert grown == sets["dagger/round_1"]["valid"].sum() == 10
     assert after["rgb"].shape == (5, 10, 2, 2, 3) and "executed" not in after  # not in demos
-    assert after["valid"][3:, 6:].sum() == 0 and texts[3] == "dagger/round_1 0"
+    assert after["valid"][3:, 6:].sum() == 0 and meta["instructions"][3] == "dagger/round_1 0"
     assert last["executed"].shape == (2, 6, 7)
     rows = {int(e) for s in range(20) for e in demos.batch_at(after, s, 4, 4, 0, among)["episode"]}
     assert rows == {0, 2, 3, 4}  # the failed relabelled episode 3 too, never failed demo 1
