@@ -77,6 +77,7 @@ def policy_actor(
     """
     gates = Gates.make() if gates is None else gates
     policy = nnx.merge(graphdef, params)
+    table = table._replace(goal=jnp.zeros((0,), jnp.float32))  # the policy reads T only
     carry0 = (
         (params, table, gates),
         policy.init_carry(1),
@@ -86,14 +87,37 @@ def policy_actor(
     return _policy_act(graphdef), carry0
 
 
-@functools.cache
+_MIXED: dict[tuple, rollout.ActFn] = {}
+
+
 def mixed_actor(env: Any, graphdef: nnx.GraphDef) -> rollout.ActFn:
     """The policy (``policy_actor``'s act), the scripted expert and random in ONE actor
-    (``rollout.mixture``), one per (env, graphdef): DAgger's rounds (beta ** i) and an
-    evaluation's policy (beta 0), expert (beta 1) and random rows all run the rollout
-    compiled once for it; the carry is ``rollout.mixture_carry(beta, policy_actor(...)[1],
-    expert.init(), random)``."""
-    return rollout.mixture(_policy_act(graphdef), expert_actor(env)[0])
+    (``rollout.mixture``), one per (env config, split, graphdef): the demonstrations
+    (beta 1, DART noise), DAgger's rounds (beta ** i) and an evaluation's policy (beta 0),
+    expert (beta 1) and random rows all run the rollout compiled once for it
+    (``demos.generate``); the carry is ``rollout.mixture_carry(beta, policy_actor(...)[1],
+    expert.init(), random, noise)``. The expert reads the env's model, never its bank."""
+    key = (env.cfg, env.split, graphdef)
+    if key not in _MIXED:
+        _MIXED[key] = rollout.mixture(_policy_act(graphdef), expert_actor(env)[0])
+    return _MIXED[key]
+
+
+def stand_in_learner(cfg: Any, n_instructions: int) -> tuple[nnx.GraphDef, Any]:
+    """(graphdef, policy carry) of a freshly initialised policy over a zero instruction
+    table [n, max_len, width]: the learner's carry of ``mixed_actor`` where it never
+    drives (beta 1: the demonstrations, before any text encoder or checkpoint exists),
+    of the shapes a trained policy's has, so those rollouts run the same program."""
+    from svm_jax.models import build
+
+    g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
+    t = cfg.text
+    table = Instructions(
+        jnp.zeros((n_instructions, t.max_len, t.instruction_width), jnp.float32),
+        jnp.zeros((n_instructions, t.max_len), jnp.float32),
+        jnp.zeros((0,), jnp.float32),
+    )
+    return g, policy_actor(g, params, table)[1]
 
 
 def ensemble_carry(h: int, action_dim: int = 7) -> tuple:

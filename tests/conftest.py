@@ -90,8 +90,11 @@ def expert_demos():
     from svm_jax.data import demos
     from svm_jax.env import tabletop
 
-    families = "place_offset,stack,inside"
-    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16, families=families)
+    families = (
+        "place_offset,stack,inside"  # grasps: 10 x 5 ms physics (the tiny push's 5 x 10 fails them)
+    )
+    cfg = dataclasses.replace(get_preset("tiny").env, task_bank_size=16, families=families,
+                              physics_dt=0.005, substeps=10)  # fmt: skip
     env = tabletop.TabletopEnv(cfg, "seen", seed=3)
     return env, demos.generate(env, 4, 4, seed=0, steps=cfg.episode_steps, progress=False)
 

@@ -65,9 +65,11 @@ _ROLLOUTS: dict[tuple, Any] = {}
 def _compiled(
     env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_obs: bool, noise: float = 0.0
 ):
-    """One jitted rollout per (env, actor function, steps, record_obs, noise): calls with the
-    same actor and another initial carry reuse the compiled program."""
-    key = (id(env), id(act), steps, record_obs, noise)
+    """One jitted rollout per (env config and split, actor function, steps, record_obs,
+    noise): calls with the same actor and another initial carry reuse the compiled
+    program, and so do envs of the same config and split on other task banks (roles):
+    the bank is the rollout's ``variant`` input, never a constant of the program."""
+    key = (env.cfg, env.split, id(act), steps, record_obs, noise)
     if key not in _ROLLOUTS:
         roll = rollout.make_rollout(env, act, steps, record_obs, action_noise=noise)
         _ROLLOUTS[key] = (env, act, jax.jit(roll))
@@ -87,6 +89,7 @@ def generate(
     actor: tuple[rollout.ActFn, Any] | None = None,
     variant: tabletop.Variant | None = None,
     action_noise: float = 0.0,
+    record_executed: bool = True,
 ) -> dict[str, np.ndarray]:
     """Roll the expert (or ``actor``) out on ``episodes`` bank draws; numpy arrays as on disk.
 
@@ -96,7 +99,8 @@ def generate(
     ``variant`` (``env.condition(...)``'s) draws from another bank or noise with the
     same compiled rollout; None = the env's own. ``action_noise`` > 0 executes the actor's
     motions plus N(0, action_noise^2) and records its clean actions (DART,
-    ``rollout.make_rollout``).
+    ``rollout.make_rollout``). An actor that labels (``rollout.mixture``) adds its
+    ``executed`` actions and ``followed`` flags, unless ``record_executed`` is false.
     """
     act, carry0 = actor or expert_actor(env)
     run = _compiled(env, act, steps, record_obs, float(action_noise))
@@ -115,7 +119,8 @@ def generate(
         ep = final.info["ep"]
         labels, extra = traj.action, {}
         if isinstance(labels, rollout.Labelled):  # DAgger: labelled by one, executed by another
-            labels, extra = labels.label, {"executed": labels.executed, "followed": labels.followed}
+            extra = {"executed": labels.executed, "followed": labels.followed}
+            labels, extra = labels.label, extra if record_executed else {}
         out = {
             "actions": labels, "valid": traj.valid, "tokens": ep.tokens,
             "token_mask": ep.token_mask, "bank_index": ep.index, **extra,

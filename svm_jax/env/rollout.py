@@ -100,25 +100,28 @@ def make_rollout(
 
 class MixCarry(NamedTuple):
     """``mixture``'s carry: beta [], the episode's coin [] (< 0 until its first step
-    draws it, then in [0, 1)), the learner's and the expert's carries, and random []
-    (1: the episode executes uniform random actions instead)."""
+    draws it, then in [0, 1)), the learner's and the expert's carries, random [] (1: the
+    episode executes uniform random actions instead) and noise [] (the std of the DART
+    noise on the expert's executed motions)."""
 
     beta: jax.Array
     coin: jax.Array
     learner: Any
     expert: Any
     random: jax.Array = jnp.float32(0.0)
+    noise: jax.Array = jnp.float32(0.0)
 
 
 def mixture_carry(
-    beta: float | jax.Array, learner0: Any, expert0: Any, random: bool = False
-) -> MixCarry:
-    """``mixture``'s initial carry for one environment: beta (and random) are inputs of
-    the compiled rollout, so every round of DAgger (beta_i = beta ** i) and every row
-    of an evaluation (learner: beta 0, expert: beta 1, random) runs the same program."""
-    return MixCarry(
-        jnp.float32(beta), jnp.float32(-1.0), learner0, expert0, jnp.float32(float(random))
-    )
+    beta: float | jax.Array, learner0: Any, expert0: Any, random: bool = False,
+    noise: float = 0.0,
+) -> MixCarry:  # fmt: skip
+    """``mixture``'s initial carry for one environment: beta, random and noise are inputs
+    of the compiled rollout, so the demonstrations (beta 1 with DART noise), every round
+    of DAgger (beta_i = beta ** i) and every row of an evaluation (learner: beta 0,
+    expert: beta 1, random) run the same program."""
+    f = jnp.float32
+    return MixCarry(f(beta), f(-1.0), learner0, expert0, f(float(random)), f(noise))
 
 
 def mixture(learner: ActFn, expert: ActFn) -> ActFn:
@@ -132,6 +135,9 @@ def mixture(learner: ActFn, expert: ActFn) -> ActFn:
     recurrent state, previous-action input and chunk ensemble see the history it made.
     beta = 1 executes the expert in every episode, beta = 0 the learner in every one;
     ``random`` executes uniform actions in [-1, 1]^7 (the tables' lower reference).
+    ``noise`` > 0 executes the expert's motions plus N(0, noise^2) on the six motion
+    components, clipped to [-1, 1], and labels its clean action (DART, as
+    ``make_rollout``'s ``action_noise``).
     The carry is a ``MixCarry`` (``mixture_carry``). Where beta >= 1 or random, the
     learner is not run (a ``lax.cond`` on the batch-wide carry fields; its action is
     zeros and its carry unchanged), so the expert's and the random rows cost no policy
@@ -149,10 +155,13 @@ def mixture(learner: ActFn, expert: ActFn) -> ActFn:
         )
         a_expert, c_expert = expert(state, carry.expert, k_expert)
         a_random = jax.random.uniform(jax.random.fold_in(k_coin, 1), (7,), jnp.float32, -1, 1)
+        motion = jnp.asarray([1, 1, 1, 1, 1, 1, 0], jnp.float32)  # the gripper: never noised
+        noise = carry.noise * motion * jax.random.normal(jax.random.fold_in(k_expert, 1), (7,))
+        a_noisy = jnp.where(carry.noise > 0, jnp.clip(a_expert + noise, -1.0, 1.0), a_expert)
         followed = ((coin < carry.beta) & (carry.random <= 0)).astype(jnp.float32)
-        executed = jnp.where(followed > 0, a_expert, a_learner)
+        executed = jnp.where(followed > 0, a_noisy, a_learner)
         executed = jnp.where(carry.random > 0, a_random, executed)
         out = Labelled(executed, a_expert, followed)
-        return out, MixCarry(carry.beta, coin, c_learner, c_expert, carry.random)
+        return out, carry._replace(coin=coin, learner=c_learner, expert=c_expert)
 
     return act
