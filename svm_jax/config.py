@@ -347,7 +347,8 @@ class TrainConfig:
     demo_episodes: int = 32
     """Expert episodes generated on the seen split (failed ones are kept, not trained on)."""
     demo_batch: int = 16
-    """Worlds per batched expert rollout."""
+    """Worlds per batched expert rollout (at ``eval_batch``, the demonstrations, DAgger and
+    the evaluation run one compiled rollout: ``agent.mixed_actor``)."""
     demo_noise: float = 0.0
     """DART (Laskey et al. 2017): std of Gaussian noise added to the expert's executed motion
     components (action units; 1 = 2 cm or 0.1 rad) while the clean action is recorded, so
@@ -449,13 +450,15 @@ TINY = Config(
     env=EnvConfig(
         families="push", episode_steps=128, max_geom_pairs=8, physics_dt=0.01, substeps=5
     ),
+    cotrl=CotrlConfig(rollout_steps=0),
     train=TrainConfig(
         demo_episodes=128, demo_noise=0.3, bc_steps=500, dagger_rounds=1, ckpt_every=100
     ),
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
 demonstrations, 500 pretraining steps (``experiments/results/learning_curve_tiny.md``:
-the same success as 1000) and one DAgger round, in 128-step episodes
+the same success as 1000), one DAgger round and CoT-RL's beam search from the first
+observation (no prefix rollout: one physics step fewer in its program), in 128-step episodes
 (``episode_length_tiny.md``) of 5 physics steps of 10 ms (the expert pushes as well as
 at 10 x 5 ms in half the time, ``expert_tiny_push_dt{5,10}ms.md``; it fails grasps,
 ``expert_tiny_substeps5.md``) with 8 pairs collided per MJX collision group

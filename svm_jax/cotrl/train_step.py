@@ -136,6 +136,8 @@ def make_gated_steps(
             return (jax.vmap(env.step)(states, a), carry, a), None
 
         c0 = (states, policy.init_carry(b), jnp.zeros((b, 7), jnp.float32))
+        if c.rollout_steps == 0:  # no second copy of the physics step in the program
+            return c0
         (states, carry, prev), _ = jax.lax.scan(body, c0, None, c.rollout_steps)
         return states, carry, prev
 
