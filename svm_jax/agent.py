@@ -78,8 +78,12 @@ def policy_actor(
     gates = Gates.make() if gates is None else gates
     policy = nnx.merge(graphdef, params)
     table = table._replace(goal=jnp.zeros((0,), jnp.float32))  # the policy reads T only
+    # committed to one device whatever made them (a fresh init is uncommitted, a restored
+    # checkpoint committed): jit keys its executables on it, so the demonstrations' stand-in,
+    # DAgger's refit and a loaded checkpoint hit one compiled rollout
+    inputs = jax.device_put((params, table, gates), jax.local_devices()[0])
     carry0 = (
-        (params, table, gates),
+        inputs,
         policy.init_carry(1),
         jnp.zeros((7,), jnp.float32),
         ensemble_carry(policy.heads.horizon, policy.heads.action_dim),
