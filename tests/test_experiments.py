@@ -397,3 +397,16 @@ def test_cotrl_success_reports_paired_differences_from_the_same_episodes():
     assert "| 5 | 2 | +18.8 [" in md  # the mean over both seeds
     with pytest.raises(SystemExit, match="positive step counts"):
         cs.main(["--run", "run", "--steps", "0"])
+
+
+def test_phase_success_names_what_the_run_lacks(tmp_path, monkeypatch):
+    from svm_jax import config as config_lib
+
+    mod = _script("phase_success")
+    monkeypatch.setattr(sys, "argv", ["phase_success.py", "--run", str(tmp_path / "nope")])
+    with pytest.raises(SystemExit, match="config.json does not exist"):
+        mod.main()
+    (tmp_path / "config.json").write_text(json.dumps(config_lib.to_dict(config_lib.TINY)))
+    monkeypatch.setattr(sys, "argv", ["phase_success.py", "--run", str(tmp_path)])
+    with pytest.raises(SystemExit, match="holds no policy checkpoint.*run the pretrain phase"):
+        mod.main()

@@ -1,0 +1,86 @@
+"""Success after each training phase of a run: its pretraining, DAgger and CoT-RL policies.
+
+    python experiments/phase_success.py --run RUN_DIR [--episodes 64] [--out STEM]
+
+Loads the run's latest checkpoint of each phase that has one (``ckpt/pretrain``,
+``ckpt/dagger``, ``ckpt/cotrl``) and rolls each policy out, alone, on the run's final
+evaluation episodes: the seen split's "eval" bank, the run's seed, episode length and
+evaluation batch, through the evaluation's own compiled rollout (``agent.mixed_actor``
+at beta 0), so the last phase's row is the eval phase's policy row. Writes STEM.md
+(default experiments/results/phase_success_<preset>.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()
+
+import provenance  # noqa: E402
+
+from svm_jax import agent, report, runs  # noqa: E402
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.data import demos  # noqa: E402
+from svm_jax.env import expert as expert_lib  # noqa: E402
+from svm_jax.env import rollout, tabletop  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+PHASES = ("pretrain", "dagger", "cotrl")
+
+
+def steps_of(run: Path, phase: str) -> str:
+    """The phase's training steps from its phases/<phase>.json ("" when absent)."""
+    p = run / "phases" / f"{phase}.json"
+    return str(json.loads(p.read_text()).get("steps", "")) if p.exists() else ""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--episodes", type=int, default=0, help="0: the run's eval_episodes")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    run = Path(args.run)
+    if not (run / "config.json").exists():
+        raise SystemExit(f"phase_success: {run / 'config.json'} does not exist")
+    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    episodes = args.episodes or cfg.train.eval_episodes
+    trained = [ph for ph in PHASES if (run / "ckpt" / ph / "latest").exists()]
+    if not trained:
+        raise SystemExit(f"phase_success: {run}/ckpt holds no policy checkpoint "
+                         f"(of {', '.join(PHASES)}): run the pretrain phase first")  # fmt: skip
+    text = runs.load_text(run, cfg)
+    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
+    table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    rows = []
+    for phase in trained:
+        g, p = runs.load_policy(run, cfg, phases=(phase,))
+        c0 = rollout.mixture_carry(0.0, agent.policy_actor(g, p, table)[1], expert_lib.init())
+        res = demos.generate(env, episodes, min(cfg.train.eval_batch, episodes), cfg.seed,
+                             cfg.env.episode_steps, progress=False,
+                             actor=(agent.mixed_actor(env, g), c0))  # fmt: skip
+        rows.append([phase, steps_of(run, phase), report.fmt_rate(res["success"]),
+                     report.fmt(res["spatial_error_cm"])])  # fmt: skip
+        print(rows[-1], flush=True)
+    stem = Path(args.out or RESULTS / f"phase_success_{cfg.name}")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    cols = ["after phase", "its steps", "success % [Wilson 95 %]", "spatial error cm"]
+    md = [provenance.header("Success after each training phase", cfg.name),
+          f"- run `{run}`: each phase's latest checkpoint rolled out alone on {episodes} "
+          f"episodes of the seen split's eval bank (seed {cfg.seed}, "
+          f"{cfg.env.episode_steps} steps), the run's final evaluation episodes; success "
+          "[Wilson 95 %], spatial error mean ± 95 % Student-t", "",
+          *report.markdown_table(cols, rows)]  # fmt: skip
+    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
