@@ -450,15 +450,17 @@ TINY = Config(
     env=EnvConfig(
         families="push", episode_steps=128, max_geom_pairs=8, physics_dt=0.01, substeps=5
     ),
-    cotrl=CotrlConfig(rollout_steps=0),
+    cotrl=CotrlConfig(rollout_steps=0, lr=3e-5),
     train=TrainConfig(
         demo_episodes=128, demo_noise=0.3, bc_steps=500, dagger_rounds=1, ckpt_every=100
     ),
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
 demonstrations, 500 pretraining steps (``experiments/results/learning_curve_tiny.md``:
-the same success as 1000), one DAgger round and CoT-RL's beam search from the first
-observation (no prefix rollout: one physics step fewer in its program), in 128-step episodes
+the same success as 1000), one DAgger round, and CoT-RL's beam search from the first
+observation (no prefix rollout: one physics step fewer in its program) with AdamW at
+3e-5 (at the paper's 3e-4 its 4 steps took the policy from 42.2 to 26.6 % of 64 episodes,
+``experiments/results/phase_success_tiny_cotrl_lr3e-4.md``), in 128-step episodes
 (``episode_length_tiny.md``) of 5 physics steps of 10 ms (the expert pushes as well as
 at 10 x 5 ms in half the time, ``expert_tiny_push_dt{5,10}ms.md``; it fails grasps,
 ``expert_tiny_substeps5.md``) with 8 pairs collided per MJX collision group
