@@ -65,7 +65,7 @@ def main() -> None:
         c0 = rollout.mixture_carry(0.0, agent.policy_actor(g, p, table)[1], expert_lib.init())
         res = demos.generate(env, episodes, min(cfg.train.eval_batch, episodes), cfg.seed,
                              cfg.env.episode_steps, progress=False,
-                             actor=(agent.mixed_actor(env, g), c0))  # fmt: skip
+                             actor=(agent.mixed_actor(env, g), c0), keep_obs=False)  # fmt: skip
         rows.append([phase, steps_of(run, phase), report.fmt_rate(res["success"]),
                      report.fmt(res["spatial_error_cm"])])  # fmt: skip
         print(rows[-1], flush=True)

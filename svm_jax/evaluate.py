@@ -64,7 +64,7 @@ class Evaluator:
 
     Per split there is one compiled rollout: the policy, the expert and random in one
     actor (``agent.mixed_actor``: ``rollout.mixture``'s beta 0, beta 1 and random
-    rows), the program DAgger's rounds run too (a persistent-cache hit after them).
+    rows), the program the demonstrations and DAgger's rounds run too.
     The conditions of a split (distractors, depth noise, paraphrases) are
     ``tabletop.Variant`` inputs of it, and checkpoints and instruction tables are
     carry inputs, so nothing recompiles between conditions, rows or pooled seeds.
@@ -111,21 +111,18 @@ class Evaluator:
             act = agent.mixed_actor(env, graphdef)
             c0 = rollout.mixture_carry(beta, learner0, ex0, random)
             res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
-                                 progress=False, actor=(act, c0), variant=variant)  # fmt: skip
+                                 progress=False, actor=(act, c0), variant=variant,
+                                 keep_obs=keep_obs)  # fmt: skip
             if keep_obs:
                 res["frames"] = res["rgb"][:gif]
             return {k: v for k, v in res.items() if k in SCALARS or k == "frames"}
 
-        runs = []
-        for i, (g, p) in enumerate(self.policies):
-            runs.append(
-                roll(g, agent.policy_actor(g, p, table)[1], 0.0, keep_obs=gif > 0 and i == 0)
-            )
+        carries = [(g, agent.policy_actor(g, p, table)[1]) for g, p in self.policies]
+        runs = [roll(g, c, 0.0, keep_obs=gif > 0 and i == 0) for i, (g, c) in enumerate(carries)]
         out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}}
-        g, p = self.policies[0]  # the references' learner carry: shapes only, never run
-        pol0 = agent.policy_actor(g, p, table)[1]
-        out["expert"] = roll(g, pol0, 1.0)
-        out["random"] = roll(g, pol0, 0.0, random=True)
+        g, c = carries[0]  # the references' learner carry: shapes only, never run
+        out["expert"] = roll(g, c, 1.0)
+        out["random"] = roll(g, c, 0.0, random=True)
         return out
 
 

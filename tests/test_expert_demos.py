@@ -72,6 +72,17 @@ def test_demos_round_trip_through_disk_and_loader(run, tmp_path):
     assert meta["instructions"] == [env.bank.instructions[i] for i in data["bank_index"]]
 
 
+def test_keep_obs_false_copies_no_observations_and_reuses_the_program(run):
+    env, data = run
+    before = len(demos._ROLLOUTS)
+    again = demos.generate(env, 4, 4, seed=0, steps=env.cfg.episode_steps, progress=False,
+                           keep_obs=False)  # fmt: skip
+    assert len(demos._ROLLOUTS) == before  # the recording program, not a new one
+    assert not set(demos.OBS_FIELDS) & set(again) and "rgb" not in again
+    for f in ("success", "spatial_error_cm", "bank_index", "actions"):
+        np.testing.assert_array_equal(again[f], data[f], err_msg=f)
+
+
 def test_load_names_the_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="episodes.npz"):
         demos.load(tmp_path)

@@ -53,25 +53,31 @@ def family_of(spec: Any) -> str:
     return "long_horizon" if isinstance(spec, ChainSpec) else spec.family
 
 
+_EXPERTS: dict[tuple, rollout.ActFn] = {}
+
+
 def expert_actor(env: tabletop.TabletopEnv) -> tuple[rollout.ActFn, jax.Array]:
     """The scripted expert as a rollout actor: (act, carry0); it keeps no memory, so its
-    carry is an unused zero."""
-    return expert_lib.Expert(env).act, expert_lib.init()
+    carry is an unused zero. One act function per (env config, split), as ``_compiled``
+    keys rollouts (the expert reads the model, never the bank), so calls of ``generate``
+    with the default actor reuse one compiled rollout."""
+    key = (env.cfg, env.split)
+    if key not in _EXPERTS:
+        _EXPERTS[key] = expert_lib.Expert(env).act
+    return _EXPERTS[key], expert_lib.init()
 
 
 _ROLLOUTS: dict[tuple, Any] = {}
 
 
-def _compiled(
-    env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_obs: bool, noise: float = 0.0
-):
-    """One jitted rollout per (env config and split, actor function, steps, record_obs,
-    noise): calls with the same actor and another initial carry reuse the compiled
+def _compiled(env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_obs: bool):
+    """One jitted rollout per (env config and split, actor function, steps, record_obs):
+    calls with the same actor and another initial carry reuse the compiled
     program, and so do envs of the same config and split on other task banks (roles):
     the bank is the rollout's ``variant`` input, never a constant of the program."""
-    key = (env.cfg, env.split, id(act), steps, record_obs, noise)
+    key = (env.cfg, env.split, id(act), steps, record_obs)
     if key not in _ROLLOUTS:
-        roll = rollout.make_rollout(env, act, steps, record_obs, action_noise=noise)
+        roll = rollout.make_rollout(env, act, steps, record_obs)
         _ROLLOUTS[key] = (env, act, jax.jit(roll))
     return _ROLLOUTS[key][2]
 
@@ -88,8 +94,8 @@ def generate(
     on_chunk: Callable[[int, dict[str, np.ndarray]], None] | None = None,
     actor: tuple[rollout.ActFn, Any] | None = None,
     variant: tabletop.Variant | None = None,
-    action_noise: float = 0.0,
     record_executed: bool = True,
+    keep_obs: bool = True,
 ) -> dict[str, np.ndarray]:
     """Roll the expert (or ``actor``) out on ``episodes`` bank draws; numpy arrays as on disk.
 
@@ -97,13 +103,14 @@ def generate(
     are independent: ``done_chunks`` (saved by an earlier, interrupted call through
     ``on_chunk(i, arrays)``) are kept and generation goes on after them.
     ``variant`` (``env.condition(...)``'s) draws from another bank or noise with the
-    same compiled rollout; None = the env's own. ``action_noise`` > 0 executes the actor's
-    motions plus N(0, action_noise^2) and records its clean actions (DART,
-    ``rollout.make_rollout``). An actor that labels (``rollout.mixture``) adds its
-    ``executed`` actions and ``followed`` flags, unless ``record_executed`` is false.
+    same compiled rollout; None = the env's own. DART noise is the actor's
+    (``rollout.mixture_carry(noise=)``). An actor that labels (``rollout.mixture``) adds
+    its ``executed`` actions and ``followed`` flags, unless ``record_executed`` is false.
+    ``keep_obs`` false leaves a recording rollout's observations on the device (the
+    program is the one that records them; nothing is copied to the host).
     """
     act, carry0 = actor or expert_actor(env)
-    run = _compiled(env, act, steps, record_obs, float(action_noise))
+    run = _compiled(env, act, steps, record_obs)
     variant = env.variant if variant is None else variant  # always an input: one compile
     done_chunks = list(done_chunks or [])
     chunks: dict[str, list[np.ndarray]] = defaultdict(list)
@@ -126,7 +133,7 @@ def generate(
             "token_mask": ep.token_mask, "bank_index": ep.index, **extra,
             **{m: final.metrics[m] for m in ("success", "spatial_error_cm", "subtasks", "n_subtasks")},
         }  # fmt: skip
-        if record_obs:
+        if record_obs and keep_obs:
             obs = traj.obs
             out |= {f: getattr(obs, f) for f in OBS_FIELDS}
             out["rgb"] = jnp.round(obs.rgb * 255).astype(jnp.uint8)
