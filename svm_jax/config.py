@@ -367,6 +367,15 @@ class TrainConfig:
     bc_window: int = 32
     """Control steps per training window (0 = the whole episode, so the decoder state starts at t = 0)."""
     bc_lr: float = 1e-3
+    bc_schedule: str = "constant"
+    """constant: ``bc_lr`` every step; cosine: a linear warmup over ``bc_warmup`` steps,
+    then a cosine decay to ``bc_lr * bc_lr_end`` at the last pretraining step (each DAgger
+    refit runs the same schedule over its ``dagger_steps``). The rate is an input of the
+    compiled step (``pretrain.with_learning_rate``): both share one program."""
+    bc_warmup: int = 25
+    """Warmup steps of the cosine schedule."""
+    bc_lr_end: float = 0.05
+    """Final learning rate of the cosine schedule, as a fraction of ``bc_lr``."""
     bc_nll_weight: float = 0.1
     """Weight of the Gaussian NLL that fits log-std (``pretrain.bounded_nll``: it trains the
     log-std head alone, residuals clipped at 10 std; 0 = MSE only)."""
@@ -641,6 +650,7 @@ _CHOICES = {
     "text.feed_forward": ("relu", "gated-gelu"),
     "model.decoder": ("mamba", "transformer"),
     "cotrl.advantage": ("gae", "group"),
+    "train.bc_schedule": ("constant", "cosine"),
 }
 
 

@@ -255,6 +255,33 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     )
 
 
+def learning_rate(cfg: Config, i: int, total: int) -> float:
+    """The learning rate of step ``i`` (0-based) of ``total`` (``train.bc_schedule``):
+    constant ``bc_lr``, or a linear warmup over ``bc_warmup`` steps to ``bc_lr`` and a
+    cosine decay to ``bc_lr * bc_lr_end`` at the last step. A function of the step alone,
+    so a resumed run sets the rate it would have had."""
+    t = cfg.train
+    if t.bc_schedule == "constant" or total <= 1:
+        return t.bc_lr
+    if t.bc_schedule != "cosine":
+        raise ValueError(f"train.bc_schedule {t.bc_schedule!r}: expected constant or cosine")
+    w = min(t.bc_warmup, total - 1)
+    if i < w:
+        return t.bc_lr * (i + 1) / (w + 1)
+    frac = (i - w) / max(total - 1 - w, 1)
+    end = t.bc_lr * t.bc_lr_end
+    return end + 0.5 * (t.bc_lr - end) * (1.0 + math.cos(math.pi * min(frac, 1.0)))
+
+
+def with_learning_rate(opt_state: Any, lr: float) -> Any:
+    """``opt_state`` of ``make_optimizer`` with its injected learning rate set to ``lr``,
+    placed as the old value was (the compiled step sees the same committed input)."""
+    clip, adam = opt_state
+    old = adam.hyperparams["learning_rate"]
+    new = jax.device_put(jnp.asarray(lr, old.dtype), old.sharding)
+    return (clip, adam._replace(hyperparams={**adam.hyperparams, "learning_rate": new}))
+
+
 def bc_update(
     graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
