@@ -113,8 +113,11 @@ def stand_in_learner(cfg: Any, n_instructions: int) -> tuple[nnx.GraphDef, Any]:
     drives (beta 1: the demonstrations, before any text encoder or checkpoint exists),
     of the shapes a trained policy's has, so those rollouts run the same program."""
     from svm_jax.models import build
+    from svm_jax.runs import stand_in
 
-    g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
+    # zeros of the policy's shapes: an eager init runs ~100 small programs, and the
+    # values never matter where the learner never drives
+    g, params = stand_in(lambda: build(cfg, nnx.Rngs(cfg.seed)))
     t = cfg.text
     table = Instructions(
         jnp.zeros((n_instructions, t.max_len, t.instruction_width), jnp.float32),
