@@ -18,7 +18,10 @@ from __future__ import annotations
 
 import os
 import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from jax import monitoring
 
@@ -29,7 +32,10 @@ _DURATIONS = {
 }
 _COUNTS = {"/jax/compilation_cache/cache_hits": "cache_hits"}
 _lock = threading.Lock()
-_totals = {"compile_s": 0.0, "lower_s": 0.0, "programs": 0, "cache_hits": 0}
+_ZERO = {"compile_s": 0.0, "lower_s": 0.0, "programs": 0, "cache_hits": 0}
+_totals = dict(_ZERO)
+_ahead_totals: dict[str, dict] = {}
+_local = threading.local()
 _installed = False
 
 DEFAULT_CACHE = "~/.cache/svm_jax/jax"
@@ -37,21 +43,28 @@ DEFAULT_CACHE = "~/.cache/svm_jax/jax"
 honoured); ``$SVM_JAX_COMPILE_CACHE`` or ``--compile-cache`` change it, "off" disables."""
 
 
+def _bucket() -> dict:
+    """The totals this thread adds to: an ``Ahead`` job's own, else the process's."""
+    name = getattr(_local, "ahead", None)
+    return _totals if name is None else _ahead_totals.setdefault(name, dict(_ZERO))
+
+
 def _on_duration(event: str, secs: float, **_: object) -> None:
     key = _DURATIONS.get(event)
     if key is None:
         return
     with _lock:
-        _totals[key] += secs
+        b = _bucket()
+        b[key] += secs
         if key == "compile_s":
-            _totals["programs"] += 1
+            b["programs"] += 1
 
 
 def _on_event(event: str, **_: object) -> None:
     key = _COUNTS.get(event)
     if key is not None:
         with _lock:
-            _totals[key] += 1
+            _bucket()[key] += 1
 
 
 def install() -> None:
@@ -86,6 +99,58 @@ class Clock:
         end = self._end or totals()
         out = {k: end[k] - self._start[k] for k in end}
         return {k: round(v, 1) if isinstance(v, float) else v for k, v in out.items()}
+
+
+class Ahead:
+    """Programs of later phases compiled in background threads while earlier ones run.
+
+    XLA compiles a program on one core, and a phase that is compiling leaves the other
+    cores idle: ``start(name, make)`` runs ``make() -> (jitted, args)`` in a thread and
+    compiles ``jitted.lower(*args)`` there; ``take(name)`` waits for it and returns
+    ``(compiled, figures)``, the executable (callable on arguments of the same shapes,
+    dtypes and shardings; ``None`` if the job failed, with the error in the figures) and
+    its compile figures, which the phases' ``Clock`` does not count. With the persistent
+    cache on, the program is also stored there.
+    """
+
+    def __init__(self) -> None:
+        self._jobs: dict[str, tuple[threading.Thread, dict]] = {}
+
+    def start(self, name: str, make: Callable[[], tuple[Any, tuple]]) -> None:
+        if name in self._jobs:
+            return
+        out: dict = {}
+
+        def job() -> None:
+            _local.ahead = name
+            t0 = time.time()
+            try:
+                jitted, args = make()
+                out["compiled"] = jitted.lower(*args).compile()
+            except Exception as e:  # the phase compiles it itself; say why in its figures
+                out["error"] = f"{type(e).__name__}: {str(e)[:300]}"
+            out["wall_s"] = round(time.time() - t0, 1)
+
+        install()
+        th = threading.Thread(target=job, name=f"ahead-{name}", daemon=True)
+        self._jobs[name] = (th, out)
+        th.start()
+
+    def take(self, name: str) -> tuple[Any, dict]:
+        """(compiled or None, figures: ahead:compile_s, ahead:lower_s, ahead:programs,
+        ahead:wait_s, ahead:wall_s, ahead:error); (None, {}) if ``name`` never started."""
+        if name not in self._jobs:
+            return None, {}
+        th, out = self._jobs.pop(name)
+        t0 = time.time()
+        th.join()
+        with _lock:
+            figs = dict(_ahead_totals.pop(name, _ZERO))
+        figs = {k: round(v, 1) if isinstance(v, float) else v for k, v in figs.items()}
+        figs |= {"wait_s": round(time.time() - t0, 1), "wall_s": out.get("wall_s", 0.0)}
+        if "error" in out:
+            figs["error"] = out["error"]
+        return out.get("compiled"), {f"ahead:{k}": v for k, v in figs.items()}
 
 
 def cache_dir(setting: str | None = None) -> Path | None:

@@ -51,6 +51,17 @@ def load_text(run_root: Path, cfg: Config):
     return TextStack(tok, eg, ep, pg, pp, enc_tok)
 
 
+def stand_in(build_fn) -> tuple[nnx.GraphDef, nnx.State]:
+    """(graphdef, zero state) of the module ``build_fn()`` makes, shapes only
+    (``nnx.eval_shape``: no initialiser runs): the inputs a program is compiled for
+    before the trained values exist."""
+    import jax
+    import jax.numpy as jnp
+
+    g, shapes = nnx.split(nnx.eval_shape(build_fn))
+    return g, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+
 def load_summarizer(run_root: Path, cfg: Config):
     from svm_jax.checkpoint import PhaseCheckpoints
     from svm_jax.cotrl import summarizer as sm
@@ -111,19 +122,28 @@ def cotrl_context(
     text: Any,
     phases: tuple[str, ...] = ("dagger", "pretrain"),
     mesh: Any = None,
+    stand_ins: bool = False,
 ) -> CotrlContext:
     """The CoT-RL context of a run, built one way for the train command's cotrl phase and
     the experiments: the run seed's "train" bank of the seen split, its instruction
     table, the summarizer and phi frozen, and the policy of the first of ``phases`` with
-    a checkpoint (by default after DAgger, else after pretraining)."""
+    a checkpoint (by default after DAgger, else after pretraining). ``stand_ins``: zero
+    policy and summarizer parameters of the trained ones' shapes (``stand_in``), to
+    compile the step before they are trained (only the text stack must exist)."""
     from svm_jax import sharding
     from svm_jax.agent import instruction_table
     from svm_jax.cotrl import ppo, train_step
+    from svm_jax.cotrl import summarizer as sm
     from svm_jax.env import tabletop
+    from svm_jax.models import build
 
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="train")
-    g, params = load_policy(run_root, cfg, phases=phases)
-    sg, sp = load_summarizer(run_root, cfg)
+    if stand_ins:
+        g, params = stand_in(lambda: build(cfg, nnx.Rngs(0)))
+        sg, sp = stand_in(lambda: sm.build(cfg, nnx.Rngs(0)))
+    else:
+        g, params = load_policy(run_root, cfg, phases=phases)
+        sg, sp = load_summarizer(run_root, cfg)
     table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
     frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
     if mesh is not None:

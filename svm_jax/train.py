@@ -1,4 +1,4 @@
-"""python -m svm_jax.train: demonstrations -> text -> summarizer -> pretraining -> DAgger -> CoT-RL -> eval.
+"""python -m svm_jax.train: text -> demonstrations -> summarizer -> pretraining -> DAgger -> CoT-RL -> eval.
 
     python -m svm_jax.train                          # the tiny preset, a new run directory
     python -m svm_jax.train --preset paper --model.decoder transformer
@@ -10,7 +10,7 @@ CoT-RL batches over N devices, ``--mesh.fsdp M`` shards parameters and optimizer
 state; several hosts start the same command with ``--mesh.coordinator``,
 ``--mesh.num_processes``, ``--mesh.process_id`` (or SVM_JAX_* env vars). Only
 process 0 writes the run directory's logs, config and summaries; the host-side
-phases (demos, text, summarizer, eval) run on process 0 while the others wait;
+phases (text, demos, summarizer, eval) run on process 0 while the others wait;
 pretraining and CoT-RL run on all. ``--resume`` accepts ``--mesh.*`` overrides:
 a checkpoint restores onto any mesh.
 
@@ -63,8 +63,8 @@ from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.runs import TrainingError, load_text  # noqa: E402
 
-PHASES = ("demos", "text", "summarizer", "pretrain", "dagger", "cotrl", "eval")
-HOST_PHASES = ("demos", "text", "summarizer", "eval")
+PHASES = ("text", "demos", "summarizer", "pretrain", "dagger", "cotrl", "eval")
+HOST_PHASES = ("text", "demos", "summarizer", "eval")
 """Phases that run on process 0 only (the others wait); pretrain, dagger and cotrl run on all
 (dagger's rollouts on process 0)."""
 
@@ -175,6 +175,7 @@ class Run:
             if not f.exists():
                 f.write_text(json.dumps(config_lib.to_dict(cfg), indent=1))
         self._tb = None
+        self.ahead = compile_stats.Ahead()
 
     @property
     def mesh(self):
@@ -463,8 +464,10 @@ def phase_pretrain(run: Run, text) -> dict:
     def step_fn(state, i):
         host = demos.batch_at(data, i, t.bc_batch, t.bc_window, cfg.seed)
         batch = pretrain.to_batch(host, table.tokens, table.mask, ground, (cfg.seed, i))
-        p, o, m = step(state["params"], state["opt"], sharding.global_batch(batch, run.mesh))
-        return {"params": p, "opt": o}, m
+        lr = pretrain.learning_rate(cfg, i, t.bc_steps)
+        opt = pretrain.with_learning_rate(state["opt"], lr)
+        p, o, m = step(state["params"], opt, sharding.global_batch(batch, run.mesh))
+        return {"params": p, "opt": o}, m | {"lr": lr}
 
     state, last = _loop(run, "pretrain", t.bc_steps, {"params": params, "opt": tx.init(params)},
                         step_fn)  # fmt: skip
@@ -615,22 +618,40 @@ def phase_dagger(run: Run, text) -> dict:
             text, meta, t.bc_grounding, cfg.seed, style, cfg.text.max_len, lens.get("ground_len")
         )
 
-        def step_fn(state, i, data=data, among=among, tab=tab, ground=ground):
+        def step_fn(state, i, data=data, among=among, tab=tab, ground=ground, r=r):
             host = demos.batch_at(data, t.bc_steps + i, t.bc_batch, t.bc_window, cfg.seed,
                                   among=among)  # fmt: skip
             batch = pretrain.to_batch(
                 host, tab.tokens, tab.mask, ground, (cfg.seed, t.bc_steps + i)
             )
-            p, o, mb = step(state["params"], state["opt"], sharding.global_batch(batch, run.mesh))
-            return {"params": p, "opt": o}, mb
+            lr = pretrain.learning_rate(cfg, i - (r - 1) * t.dagger_steps, t.dagger_steps)
+            opt = pretrain.with_learning_rate(state["opt"], lr)
+            p, o, mb = step(state["params"], opt, sharding.global_batch(batch, run.mesh))
+            return {"params": p, "opt": o}, mb | {"lr": lr}
 
         state, last = _loop(run, "dagger", r * t.dagger_steps, state, step_fn)
         summary = m | {k: round(v, 5) for k, v in last.items()}
     return {"rounds": t.dagger_rounds, "steps": t.dagger_rounds * t.dagger_steps, **summary}
 
 
+def _cotrl_program(run: Run) -> tuple[Any, tuple]:
+    """(the jitted CoT-RL step, arguments of its shapes and placements): stand-ins for the
+    policy and the summarizer, so it compiles (``Run.ahead``) while the demonstrations
+    and pretraining run; only the text stack must exist."""
+    from svm_jax.cotrl import train_step
+    from svm_jax.runs import cotrl_context
+
+    cfg = run.cfg
+    ctx = cotrl_context(run.root, cfg, load_text(run.root, cfg), mesh=run.mesh, stand_ins=True)
+    ts0 = train_step.init_train_state(ctx.params, ctx.tx)._asdict()
+    state = sharding.place_params(ts0, run.mesh)  # as _loop places it
+    key = sharding.place_replicated(jax.random.fold_in(jax.random.key(cfg.seed + 31), 0), run.mesh)
+    return ctx.train_step, (train_step.TrainState(**state), ctx.frozen, key)
+
+
 def phase_cotrl(run: Run, text) -> dict:
-    """CoT-RL fine-tuning: the one compiled train_step, from the pretrained policy."""
+    """CoT-RL fine-tuning: the one compiled train_step, from the pretrained policy (its
+    executable compiled ahead, ``_cotrl_program``, when the run started before it)."""
     from svm_jax.cotrl import train_step
     from svm_jax.runs import cotrl_context
 
@@ -638,16 +659,27 @@ def phase_cotrl(run: Run, text) -> dict:
     ctx = cotrl_context(run.root, cfg, text, mesh=run.mesh)
     ts0 = train_step.init_train_state(ctx.params, ctx.tx)._asdict()
     base = jax.random.key(cfg.seed + 31)
+    compiled, ahead = run.ahead.take("cotrl")
 
     def step_fn(state, i):
+        nonlocal compiled
         key = sharding.place_replicated(jax.random.fold_in(base, i), run.mesh)
-        ts, m = ctx.train_step(train_step.TrainState(**state), ctx.frozen, key)
+        args = (train_step.TrainState(**state), ctx.frozen, key)
+        if compiled is not None:
+            try:  # checked before it runs: nothing is donated when it refuses
+                ts, m = compiled(*args)
+            except (TypeError, ValueError) as e:
+                print(f"[cotrl] the step compiled ahead does not fit its inputs, compiling "
+                      f"it again: {str(e)[:200]}", flush=True)  # fmt: skip
+                compiled = None
+        if compiled is None:
+            ts, m = ctx.train_step(*args)
         m = dict(m)
         m["score"] = -m["clip_score"]
         return ts._asdict(), m
 
     _, last = _loop(run, "cotrl", cfg.train.cotrl_steps, ts0, step_fn)
-    return {"steps": cfg.train.cotrl_steps, **{k: round(v, 5) for k, v in last.items()}}
+    return {"steps": cfg.train.cotrl_steps, **{k: round(v, 5) for k, v in last.items()}} | ahead
 
 
 def phase_eval(run: Run, text) -> dict:
@@ -662,6 +694,19 @@ def phase_eval(run: Run, text) -> dict:
 
 
 # --------------------------------------------------------------------------- main
+
+
+def _start_ahead(run: Run, phases: list[str]) -> None:
+    """Compile CoT-RL's step in the background once the text stack exists (one process:
+    a multi-host run compiles it in its phase, on every host together)."""
+    if (
+        "cotrl" in phases
+        and run.cfg.train.cotrl_steps > 0
+        and run.done("text")
+        and not run.done("cotrl")
+        and jax.process_count() == 1
+    ):
+        run.ahead.start("cotrl", lambda: _cotrl_program(run))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -699,6 +744,7 @@ def main(argv: list[str] | None = None) -> None:
                 )
                 continue
             p0 = time.time()
+            _start_ahead(run, phases)
             if phase in HOST_PHASES and not run.main:
                 sharding.barrier(f"phase {phase}")  # process 0 writes its outputs
                 continue

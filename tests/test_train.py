@@ -189,6 +189,56 @@ def test_evaluate_writes_the_four_tables_with_one_compile_per_split_and_program(
         assert "- command: `python -m svm_jax.evaluate --run" in (run / "eval" / f).read_text()
 
 
+def test_the_cosine_schedule_warms_up_decays_to_its_end_and_is_an_input_of_the_step():
+    import jax
+
+    from svm_jax import pretrain
+
+    tiny = config_lib.get_preset("tiny")
+    assert pretrain.learning_rate(tiny, 7, 100) == tiny.train.bc_lr  # constant by default
+    cfg = config_lib.apply_overrides(tiny, ["train.bc_schedule=cosine", "train.bc_warmup=10",
+                                            "train.bc_lr_end=0.1"])  # fmt: skip
+    lr = [pretrain.learning_rate(cfg, i, 111) for i in range(111)]
+    lr0 = cfg.train.bc_lr
+    assert lr[0] == pytest.approx(lr0 / 11) and lr[10] == pytest.approx(lr0)
+    assert all(a < b for a, b in zip(lr[:10], lr[1:11], strict=True))  # warmup rises
+    assert all(a > b for a, b in zip(lr[10:-1], lr[11:], strict=True))  # cosine falls
+    assert lr[-1] == pytest.approx(0.1 * lr0) and lr[60] == pytest.approx(0.55 * lr0)
+    with pytest.raises(config_lib.ConfigError, match=r"train\.bc_schedule"):
+        config_lib.apply_overrides(tiny, ["train.bc_schedule=linear"])
+    params = {"w": jax.numpy.ones((3,))}
+    tx = pretrain.make_optimizer(cfg)
+    opt = jax.device_put(tx.init(params), jax.devices()[0])
+    new = pretrain.with_learning_rate(opt, 2.5e-4)
+    got = new[1].hyperparams["learning_rate"]
+    assert (
+        float(got) == pytest.approx(2.5e-4)
+        and got.sharding == opt[1].hyperparams["learning_rate"].sharding
+    )
+    assert jax.tree.structure(new) == jax.tree.structure(opt)
+    # the rate reaches the update: AdamW's first step moves each weight by about lr
+    upd, _ = tx.update({"w": jax.numpy.full((3,), 0.3)}, new, params)
+    np.testing.assert_allclose(-np.asarray(upd["w"]), 2.5e-4, rtol=1e-3)
+
+
+@pytest.mark.slow  # the CoT-RL step's compile: ~4 min on 2 cores
+def test_the_cotrl_step_compiled_ahead_is_the_one_the_phase_runs(tmp_path, prepared, cache):
+    """The CoT-RL step compiles in a background thread from stand-ins while pretraining
+    runs (``Run.ahead``); the phase then runs that executable, compiling no step again."""
+    run = _copy(prepared, tmp_path / "ahead", cotrl_steps=1)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["cotrl"] |= {"num_envs": 1, "beam_width": 2, "beam_horizon": 2, "beam_samples": 2,
+                     "summary_len": 4, "ppo_epochs": 1}  # fmt: skip
+    (run / "config.json").write_text(json.dumps(cfg))
+    r = _train(["--resume", str(run), "--phases", "pretrain,cotrl"], cache)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "compiled ahead does not fit" not in r.stdout
+    summary = json.loads((run / "phases" / "cotrl.json").read_text())
+    assert "ahead:error" not in summary, summary
+    assert summary["ahead:programs"] >= 1 and summary["ahead:lower_s"] > 0
+    assert summary["steps"] == 1 and np.isfinite(summary["loss"])
+
+
 def test_dagger_settings_are_validated_naming_the_field():
     tiny = config_lib.get_preset("tiny")
     assert tiny.train.dagger_rounds == 1 and config_lib.PRESETS["paper"].train.dagger_rounds == 0
