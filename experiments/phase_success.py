@@ -41,6 +41,16 @@ def steps_of(run: Path, phase: str) -> str:
     return str(json.loads(p.read_text()).get("steps", "")) if p.exists() else ""
 
 
+def trained_as(cfg) -> str:
+    """The run's training settings that a phase's success depends on, in one line."""
+    t, m = cfg.train, cfg.model
+    return (f"{t.demo_episodes} demonstrations (DART {t.demo_noise}), {t.bc_steps} pretraining "
+            f"steps of {t.bc_batch} x {t.bc_window} at lr {t.bc_lr} ({t.bc_schedule}), "
+            f"{t.dagger_rounds} DAgger rounds of {t.dagger_episodes} episodes (beta "
+            f"{t.dagger_beta}, {t.dagger_steps} steps), {t.cotrl_steps} CoT-RL steps at lr "
+            f"{cfg.cotrl.lr}; width {m.d_model}, pair tokens {m.pair_tokens}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True)
@@ -76,7 +86,8 @@ def main() -> None:
           f"- run `{run}`: each phase's latest checkpoint rolled out alone on {episodes} "
           f"episodes of the seen split's eval bank (seed {cfg.seed}, "
           f"{cfg.env.episode_steps} steps), the run's final evaluation episodes; success "
-          "[Wilson 95 %], spatial error mean ± 95 % Student-t", "",
+          "[Wilson 95 %], spatial error mean ± 95 % Student-t",
+          f"- its training: {trained_as(cfg)}", "",
           *report.markdown_table(cols, rows)]  # fmt: skip
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))

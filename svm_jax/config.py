@@ -476,8 +476,40 @@ at 10 x 5 ms in half the time, ``expert_tiny_push_dt{5,10}ms.md``; it fails gras
 (``broadphase_cap_tiny_*.md``) and a checkpoint every 100 steps. All five families:
 ``--env.families "" --env.physics_dt 0.005 --env.substeps 10 --env.episode_steps 160``."""
 
+SMALL = Config(
+    name="small",
+    env=EnvConfig(image_size=64, physics_dt=0.005, substeps=10, episode_steps=160),
+    model=ModelConfig(d_model=128, vit_width=128, resnet_width=32, geo_hidden=128),
+    train=TrainConfig(
+        demo_episodes=2048,
+        demo_batch=256,
+        demo_noise=0.3,
+        phi_steps=1000,
+        phi_groups=128,
+        sum_steps=1000,
+        sum_batch=64,
+        bc_steps=4000,
+        bc_batch=32,
+        dagger_rounds=2,
+        dagger_episodes=256,
+        dagger_steps=500,
+        cotrl_steps=50,
+        eval_episodes=128,
+        eval_batch=128,
+        ckpt_every=500,
+        log_every=50,
+    ),  # fmt: skip
+    cotrl=CotrlConfig(num_envs=16, rollout_steps=0, lr=3e-5),
+)
+"""The one-GPU preset: all five task families at 64 x 64 in 160-step episodes of 10 x 5 ms
+(grasps need 5 ms, ``expert_tiny_substeps5.md``), 2048 noise-injected demonstrations, 4000
+pretraining steps of 32 windows, two DAgger rounds of 256 episodes and 50
+CoT-RL steps of 16 worlds; sized for about 30 minutes on one GPU
+(``experiments/gpu_small.sh`` runs it and Table 1)."""
+
 PRESETS: dict[str, Config] = {
     "tiny": TINY,
+    "small": SMALL,
     "paper": Config(
         name="paper",
         env=EnvConfig(image_size=224),
