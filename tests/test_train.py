@@ -292,14 +292,21 @@ def test_dagger_rounds_aggregate_relabelled_episodes_and_resume_after_kill_9(
     assert json.loads((run / "phases" / "dagger.json").read_text())["steps"] == 8
 
 
-def test_the_instruction_table_is_minilm_on_its_own_tokenizer_and_phi_on_the_runs(prepared):
+def test_the_instruction_table_is_minilm_on_its_own_tokenizer_and_phi_on_the_runs(
+    prepared, monkeypatch
+):
     """The default instruction encoder is the pretrained all-MiniLM-L6-v2, read from its
     package and recorded in text/encoder.json; its tokens come from its WordPiece tokenizer
-    ([CLS] first), phi's goal embedding from the run's BPE one."""
+    ([CLS] first), phi's goal embedding from the run's BPE one. Each distinct text is
+    encoded once, in chunks (2 here), cut to the longest text: the same states as one
+    call on the whole padded batch, zeros past each text's end."""
     from svm_jax.agent import instruction_table
     from svm_jax.cotrl import reward
+    from svm_jax.cotrl import train_step as ts
     from svm_jax.runs import load_text
     from svm_jax.text import encode, minilm
+
+    monkeypatch.setattr(ts, "ENCODE_CHUNK", 2)
 
     cfg = config_lib.from_dict(json.loads((prepared / "config.json").read_text()))
     assert cfg.text.encoder == "minilm" and cfg.text.instruction_width == 384
@@ -307,14 +314,16 @@ def test_the_instruction_table_is_minilm_on_its_own_tokenizer_and_phi_on_the_run
     assert rec["name"] == minilm.NAME and rec["weights_sha256"] == minilm.WEIGHTS_SHA256
     assert not (prepared / "text" / "t5").exists()
     text = load_text(prepared, cfg)
-    words = ["put the red cube 10 cm left of the blue plate", "push the green cube forward"]
+    words = ["put the red cube 10 cm left of the blue plate", "push the green cube forward",
+             "push it", "put the red cube 10 cm left of the blue plate", "stack the mug"]  # fmt: skip
     table = instruction_table(text, words, cfg.text.max_len)
     wp = minilm.load_tokenizer()
     ids, mask = encode(wp, words, cfg.text.max_len)
     assert (ids[:, 0] == wp.cls_token_id).all()
     np.testing.assert_array_equal(np.asarray(table.mask), mask)
-    want = minilm.load_model().encode(ids, mask)
-    np.testing.assert_allclose(np.asarray(table.tokens), np.asarray(want), atol=1e-5)
+    assert table.tokens.shape == (5, cfg.text.max_len, 384)
+    want = np.asarray(minilm.load_model().encode(ids, mask)) * np.asarray(mask)[..., None]
+    np.testing.assert_allclose(np.asarray(table.tokens), want, atol=1e-5)
     bpe_ids, bpe_mask = encode(text.tok, words, cfg.text.max_len)
     goal = reward.embed(text.phi_graphdef, text.phi_params, bpe_ids, bpe_mask)
     np.testing.assert_allclose(np.asarray(table.goal), np.asarray(goal), atol=1e-5)

@@ -22,10 +22,12 @@ and indexed by the episode's bank index inside the step.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import nnx
 from jax.sharding import Mesh
@@ -65,16 +67,59 @@ def frozen_tables(
     """Host side: T tokens [N, L, d], mask [N, L] and phi goal embeddings [N, d_proj].
 
     ``tok`` tokenizes for phi, ``text_tok`` for T (None: ``tok``); the mask is T's.
+    Each distinct text is encoded once, in chunks of ``ENCODE_CHUNK`` cut to the longest
+    text's tokens (rounded up to 8, so tables of any size share a few programs); token
+    states past a text's end are zeros (the mask hides them wherever they are read).
     """
     from svm_jax.text import encode
+
+    uniq, inverse = np.unique(np.asarray(instructions, dtype=object), return_inverse=True)
+    uniq = [str(u) for u in uniq]
+    ids, mask = encode(tok, uniq, max_len)
+    goal = _chunked(_phi_embed, phi_graphdef, phi_params, ids, mask)
+    if text_tok is not None:
+        ids, mask = encode(text_tok, uniq, max_len)
+    tokens = _chunked(_text_states, text_graphdef, text_params, ids, mask)
+    mask = np.asarray(mask, np.float32)
+    tokens = jnp.pad(tokens, ((0, 0), (0, max_len - tokens.shape[1]), (0, 0)))
+    tokens = tokens * mask[..., None]  # zeros past each text's end
+    take = jnp.asarray(inverse.reshape(-1))
+    return tokens[take], jnp.asarray(mask)[take], goal[take]
+
+
+ENCODE_CHUNK = 256
+"""Texts per call of a frozen encoder in ``frozen_tables``."""
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _phi_embed(graphdef, params, ids, mask):
+    return reward.embed(graphdef, params, ids, mask)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _text_states(graphdef, params, ids, mask):
     from svm_jax.text.api import encode_text
 
-    ids, mask = (jnp.asarray(a) for a in encode(tok, instructions, max_len))
-    goal = jax.jit(reward.embed, static_argnums=0)(phi_graphdef, phi_params, ids, mask)
-    if text_tok is not None:
-        ids, mask = (jnp.asarray(a) for a in encode(text_tok, instructions, max_len))
-    tokens, _ = jax.jit(encode_text, static_argnums=0)(text_graphdef, text_params, ids, mask)
-    return tokens, mask.astype(jnp.float32), goal
+    return encode_text(graphdef, params, ids, mask)[0]
+
+
+def _chunked(fn, graphdef, params, ids, mask) -> jax.Array:
+    """fn over [N, L] token ids in chunks of ENCODE_CHUNK rows (or the power of 2 that holds
+    N), cut to the longest row's length (a multiple of 8); rows padded with empty texts,
+    cut off again."""
+    ids, mask = np.asarray(ids), np.asarray(mask)
+    n = ids.shape[0]
+    used = int(np.flatnonzero(mask.any(0)).max(initial=0)) + 1
+    length = min(ids.shape[1], -(-used // 8) * 8)
+    step = min(ENCODE_CHUNK, 1 << max(n - 1, 0).bit_length())  # a power of 2 >= n, or the chunk
+    rows = -(-n // step) * step
+    pad = lambda a: np.pad(a[:, :length], ((0, rows - n), (0, 0)))  # noqa: E731
+    ids, mask = pad(ids), pad(mask)
+    if rows > n:  # empty padding texts keep one real token (attention needs one key)
+        mask[n:, 0] = 1
+    out = [fn(graphdef, params, jnp.asarray(ids[i : i + step]), jnp.asarray(mask[i : i + step]))
+           for i in range(0, rows, step)]  # fmt: skip
+    return jnp.concatenate(out)[:n]
 
 
 def make_train_step(*args, **kwargs):
