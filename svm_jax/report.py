@@ -99,9 +99,11 @@ def paired_bootstrap(
 
 
 def fmt(x: np.ndarray, scale: float = 1.0, digits: int = 1) -> str:
-    """Mean ± 95 % Student-t half-width of x * scale, "12.3 ± 4.5" (not for success
+    """Mean ± 95 % Student-t half-width of x * scale over its finite values (a diverged
+    episode's spatial error is NaN: ``demos.sanitize``), "12.3 ± 4.5" (not for success
     rates: ``fmt_rate``)."""
-    m, h = ci95(np.asarray(x, np.float64) * scale)
+    x = np.asarray(x, np.float64).reshape(-1)
+    m, h = ci95(x[np.isfinite(x)] * scale)
     return f"{m:.{digits}f} ± {h:.{digits}f}"
 
 

@@ -301,7 +301,8 @@ def phase_demos(run: Run, demos_from: str = "") -> dict:
     bar.close()
     demos.save(out, data, env, {"split": "seen", "preset": cfg.name, "seed": cfg.seed})
     shutil.rmtree(parts)
-    return {"episodes": len(data["success"]), "success": float(data["success"].mean())}
+    return {"episodes": len(data["success"]), "success": float(data["success"].mean()),
+            "diverged": int(data["diverged"].sum())}  # fmt: skip
 
 
 def phase_text(run: Run) -> dict:

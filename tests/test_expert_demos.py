@@ -190,3 +190,39 @@ def test_grounding_instructions_name_on_table_objects_the_parser_recovers(run, t
             spec = language.parse(texts[e * 6 + m], sub)
             assert spec.family == meta["families"][e]
             assert [slots[s] for s in spec.objects[:2]] == objects[e, m].tolist()
+
+
+def test_a_diverged_episode_is_cut_at_its_first_non_finite_step_and_counts_as_failed():
+    """``demos.sanitize``: from the first non-finite value of a valid step on, the episode's
+    steps are invalid and its values 0; it is a failure with no spatial error (NaN, which
+    ``report.fmt`` leaves out); the other episodes are untouched."""
+    from svm_jax import report
+
+    n, t = 3, 6
+    rng = np.random.default_rng(0)
+    chunk = {
+        "actions": rng.normal(size=(n, t, 7)).astype(np.float32),
+        "poses": rng.normal(size=(n, t, 2, 2, 4)).astype(np.float32),
+        "rgb": rng.integers(0, 255, size=(n, t, 4, 4, 3)).astype(np.uint8),
+        "valid": np.ones((n, t), np.float32),
+        "success": np.ones(n, np.float32),
+        "subtasks": np.ones(n, np.float32),
+        "spatial_error_cm": np.array([1.0, 2.0, 3.0], np.float32),
+    }
+    chunk["valid"][2, 5] = 0  # a step past the end: its NaN is not a divergence
+    chunk["poses"][2, 5, 0, 1, 2] = np.nan
+    chunk["poses"][1, 3, 1, 0, 0] = np.inf
+    chunk["actions"][1, 4] = np.nan
+    out = demos.sanitize(chunk)
+    np.testing.assert_array_equal(out["diverged"], [0, 1, 0])
+    np.testing.assert_array_equal(out["valid"][1], [1, 1, 1, 0, 0, 0])
+    np.testing.assert_array_equal(out["success"], [1, 0, 1])
+    np.testing.assert_array_equal(out["subtasks"], [1, 0, 1])
+    assert np.isnan(out["spatial_error_cm"][1]) and out["spatial_error_cm"][0] == 1.0
+    assert np.isfinite(out["poses"][1]).all() and np.isfinite(out["actions"][1]).all()
+    for k in ("actions", "rgb"):
+        np.testing.assert_array_equal(out[k][0], chunk[k][0])
+    np.testing.assert_array_equal(out["valid"][2], chunk["valid"][2])
+    assert report.fmt(out["spatial_error_cm"]).startswith("2.0 ±")  # mean of the finite two
+    clean = demos.sanitize({k: v[[0]] for k, v in chunk.items()})
+    assert clean["diverged"].tolist() == [0.0]

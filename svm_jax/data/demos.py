@@ -138,7 +138,7 @@ def generate(
             out |= {f: getattr(obs, f) for f in OBS_FIELDS}
             out["rgb"] = jnp.round(obs.rgb * 255).astype(jnp.uint8)
             out["depth"] = obs.depth.astype(jnp.float16)
-        chunk = {name: np.asarray(v)[:n] for name, v in out.items()}
+        chunk = sanitize({name: np.asarray(v)[:n] for name, v in out.items()})
         for name, v in chunk.items():
             chunks[name].append(v)
         if on_chunk is not None:
@@ -151,6 +151,36 @@ def generate(
                 flush=True,
             )
     return {k: np.concatenate(v) for k, v in chunks.items()}
+
+
+def sanitize(chunk: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Episodes whose simulation diverged (a non-finite value in a valid step, once in
+    a few hundred episodes at 10 ms physics steps): their steps from the first such one
+    on become invalid, those values 0, the episode a failure with no subtask done and no
+    spatial error (NaN), flagged in ``diverged`` [n]. Training skips invalid steps and
+    failed demonstrations, the normalisation statistics and DAgger's refit never see the
+    non-finite values, and evaluation counts the episode as failed."""
+    valid = chunk["valid"]
+    n, t = valid.shape
+    bad = np.zeros((n, t), bool)
+    for v in chunk.values():
+        if v.dtype.kind == "f" and v.shape[:2] == (n, t):
+            bad |= ~np.isfinite(v.reshape(n, t, -1)).all(-1)
+    bad &= valid > 0
+    diverged = bad.any(1) | ~np.isfinite(chunk["spatial_error_cm"])
+    out = dict(chunk)
+    if diverged.any():
+        cut = np.cumsum(bad, axis=1) > 0  # from the first bad step on
+        for name, v in chunk.items():
+            if v.dtype.kind == "f" and v.shape[:2] == (n, t):
+                out[name] = np.where(np.isfinite(v), v, 0).astype(v.dtype)
+        out["valid"] = np.where(cut, 0, valid).astype(valid.dtype)
+        for m in ("success", "subtasks"):
+            out[m] = np.where(diverged, 0, chunk[m]).astype(chunk[m].dtype)
+        err = chunk["spatial_error_cm"]
+        out["spatial_error_cm"] = np.where(diverged, np.nan, err).astype(err.dtype)
+    out["diverged"] = diverged.astype(np.float32)
+    return out
 
 
 def save(
