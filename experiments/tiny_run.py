@@ -56,13 +56,23 @@ def report(run: Path, wall_s: float | None, peak_gb: float | None, note: str = "
     md += ["", "| phase | seconds | compile s (programs, cache hits) | trace + lower s | summary |",
            "|---|---|---|---|---|"]  # fmt: skip
     for p, s in phases.items():
-        rest = {k: v for k, v in s.items() if k != "seconds" and not k.startswith("compile:")}
+        rest = {k: v for k, v in s.items()
+                if k != "seconds" and not k.startswith(("compile:", "ahead:"))}  # fmt: skip
         short = ", ".join(f"{k} {round(v, 4) if isinstance(v, float) else v}"
                           for k, v in rest.items() if not isinstance(v, (dict, list)))  # fmt: skip
         comp = (f"{s['compile:compile_s']} ({s['compile:programs']}, {s['compile:cache_hits']})"
                 if "compile:compile_s" in s else "-")  # fmt: skip
         md.append(f"| {p} | {s.get('seconds', '-')} | {comp} | {s.get('compile:lower_s', '-')} "
                   f"| {short or '-'} |")  # fmt: skip
+    for p, s in phases.items():
+        if "ahead:compile_s" in s:
+            md += ["", f"The {p} phase's program compiled ahead, in a background thread while "
+                   f"earlier phases ran: compile {s['ahead:compile_s']} s "
+                   f"({s['ahead:programs']} programs), trace + lower {s['ahead:lower_s']} s, "
+                   f"{s['ahead:wall_s']} s of wall in all; the phase waited "
+                   f"{s['ahead:wait_s']} s for it"
+                   + (f"; it failed ({s['ahead:error']})" if "ahead:error" in s else "")
+                   + "."]  # fmt: skip
     cols = list(rows[0])
     md += ["", "Final evaluation (eval phase, seen split):", "",
            "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip

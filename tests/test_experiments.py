@@ -321,6 +321,10 @@ def test_tiny_run_reports_phases_and_the_eval_table(tmp_path):
     (run / "phases" / "demos.json").write_text(json.dumps(demos))
     with pytest.raises(SystemExit, match="has not finished its eval phase"):
         tiny_run.report(run, None, None)
+    cotrl = {"steps": 4, "loss": 0.5, "seconds": 20.0, "ahead:compile_s": 150.5,
+             "ahead:lower_s": 60.2, "ahead:programs": 40, "ahead:cache_hits": 0,
+             "ahead:wait_s": 0.0, "ahead:wall_s": 230.0}  # fmt: skip
+    (run / "phases" / "cotrl.json").write_text(json.dumps(cotrl))
     (run / "phases" / "eval.json").write_text(json.dumps({"policy": 0.25, "seconds": 7.0}))
     with open(run / "eval.csv", "w", newline="") as f:
         csv.writer(f).writerows([["policy", "success %"], ["policy", "25.0 [10.2, 49.5]"]])
@@ -330,6 +334,8 @@ def test_tiny_run_reports_phases_and_the_eval_table(tmp_path):
     assert "| policy | 25.0 [10.2, 49.5] |" in md
     assert "train command wall: 25.0 min, peak memory 4.5 GB" in md
     assert md.index("| demos |") < md.index("| eval |")
+    assert "| cotrl | 20.0 | - | - | steps 4, loss 0.5 |" in md  # its ahead figures apart:
+    assert "compile 150.5 s (40 programs), trace + lower 60.2 s, 230.0 s of wall" in md
 
 
 def test_bc_state_nearfield_features_add_the_task_objects_near_field():
