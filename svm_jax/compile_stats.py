@@ -110,11 +110,14 @@ class Ahead:
     ``(compiled, figures)``, the executable (callable on arguments of the same shapes,
     dtypes and shardings; ``None`` if the job failed, with the error in the figures) and
     its compile figures, which the phases' ``Clock`` does not count. With the persistent
-    cache on, the program is also stored there.
+    cache on, the program is also stored there. The thread runs at ``nice`` (19: only
+    on cores the phases leave idle; a compile at normal priority beside the
+    demonstrations' two-core rollouts slowed them by 167 s in a 432-s phase).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, nice: int = 19) -> None:
         self._jobs: dict[str, tuple[threading.Thread, dict]] = {}
+        self.nice = nice
 
     def start(self, name: str, make: Callable[[], tuple[Any, tuple]]) -> None:
         if name in self._jobs:
@@ -123,6 +126,10 @@ class Ahead:
 
         def job() -> None:
             _local.ahead = name
+            try:  # Linux: a thread is a task with its own nice value, inherited by XLA's
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+            except (AttributeError, OSError):  # elsewhere: normal priority
+                pass
             t0 = time.time()
             try:
                 jitted, args = make()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import pytest
 
 from svm_jax import compile_stats
 
@@ -34,3 +35,38 @@ def test_cache_dir_reads_the_setting_the_environment_and_off(monkeypatch, tmp_pa
     assert compile_stats.cache_dir() is None
     assert compile_stats.cache_dir(str(tmp_path / "c")) == tmp_path / "c"
     assert compile_stats.cache_dir("off") is None
+
+
+def test_ahead_compiles_in_a_niced_thread_apart_from_the_clock_and_reports_failures():
+    import os
+    import threading
+
+    import numpy as np
+
+    seen = {}
+
+    def make():
+        seen["nice"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+        f = jax.jit(lambda x: jnp.sin(x) @ x.T + 5.0)
+        return f, (jnp.ones((24, 24)),)
+
+    ahead = compile_stats.Ahead()
+    with compile_stats.Clock() as c:
+        ahead.start("f", make)
+        ahead.start("f", make)  # started once
+        compiled, figs = ahead.take("f")
+    assert c.result()["programs"] == 0  # the phase's clock does not count it
+    assert figs["ahead:programs"] >= 1 and figs["ahead:compile_s"] > 0
+    assert "ahead:error" not in figs and seen["nice"] == 19
+    x = jnp.arange(24 * 24, dtype=jnp.float32).reshape(24, 24) / 500
+    np.testing.assert_allclose(compiled(x), jnp.sin(x) @ x.T + 5.0, rtol=1e-6)
+    with pytest.raises(TypeError):  # other shapes: the phase falls back to its jit
+        compiled(jnp.ones((3, 3)))
+    assert ahead.take("f") == (None, {}) and ahead.take("never") == (None, {})
+
+    def broken():
+        raise ValueError("no text stack")
+
+    ahead.start("b", broken)
+    compiled, figs = ahead.take("b")
+    assert compiled is None and figs["ahead:error"] == "ValueError: no text stack"
