@@ -1,5 +1,5 @@
 #!/bin/bash
-# The small preset on one GPU (about 30 minutes): train it, then Table 1 (seen, unseen,
+# The small preset on one GPU (aimed at 30 minutes; not yet measured): train it, then Table 1 (seen, unseen,
 # long-horizon) on 128 episodes a split of its evaluation bank.
 #   bash experiments/gpu_small.sh [RUN_DIR]      (default runs/small; rerun to resume)
 # Needs jax with CUDA (pip install -U "jax[cuda12]") beside the project's dependencies.

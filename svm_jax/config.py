@@ -504,7 +504,7 @@ SMALL = Config(
 """The one-GPU preset: all five task families at 64 x 64 in 160-step episodes of 10 x 5 ms
 (grasps need 5 ms, ``expert_tiny_substeps5.md``), 2048 noise-injected demonstrations, 4000
 pretraining steps of 32 windows, two DAgger rounds of 256 episodes and 50
-CoT-RL steps of 16 worlds; sized for about 30 minutes on one GPU
+CoT-RL steps of 16 worlds; aimed at about 30 minutes on one GPU, not yet measured
 (``experiments/gpu_small.sh`` runs it and Table 1)."""
 
 PRESETS: dict[str, Config] = {
