@@ -1,0 +1,126 @@
+"""Which input the trained policy's success rests on: its closed-loop success with one
+input taken away at test time.
+
+    python experiments/input_ablation.py --run RUN_DIR [--episodes 64] [--out STEM]
+
+Loads the run's final policy (``runs.load_policy``: after CoT-RL, else DAgger, else
+pretraining) and rolls it out on the run's final evaluation episodes (the seen split's
+"eval" bank, the run's seed, episode length and evaluation batch) through the
+evaluation's own compiled rollout (``agent.mixed_actor`` at beta 0), once per condition:
+
+* full: every input, the eval phase's policy row;
+* text: each episode gets another episode's instruction (the bank's table rolled by
+  half its length), the observation unchanged;
+* objects: the geometry gate off (``Gates.use_geometry`` 0: no object tokens, so no
+  box, pose or crop, and the pointers have nothing to pick);
+* depth: the depth gate off (``Gates.use_depth`` 0);
+* pixels: the RGB and depth images replaced by their demonstration means (the policy's
+  normalisation std of both set to 1e9, so every pixel normalises to 0, the value of a
+  mean pixel); boxes, poses and the crops' positions stay.
+
+Every condition is an input of the one compiled rollout (gates, instruction table and
+parameters are carry inputs), so they share its program. Per row: success [Wilson 95
+%], spatial error mean ± 95 % Student-t, and the paired difference from the full row
+(episodes are the same layouts; percentile bootstrap over them). Writes STEM.md
+(default experiments/results/input_ablation_<preset>.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import provenance  # noqa: E402
+from phase_success import trained_as  # noqa: E402
+
+from svm_jax import agent, report, runs  # noqa: E402
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.data import demos  # noqa: E402
+from svm_jax.env import expert as expert_lib  # noqa: E402
+from svm_jax.env import rollout, tabletop  # noqa: E402
+from svm_jax.models.fusion import Gates  # noqa: E402
+from svm_jax.models.normalize import with_statistics  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+BLANK_STD = 1e9
+"""The normalisation std that maps every pixel to 0 (its demonstration mean)."""
+
+
+def blank_pixels(params, run: Path):
+    """The policy's params with the RGB and depth std at ``BLANK_STD``."""
+    stats = json.loads((run / "normalization.json").read_text())
+    for f in ("rgb", "depth"):
+        stats[f]["std"] = [BLANK_STD] * len(stats[f]["std"])
+    return with_statistics(params, stats)
+
+
+def conditions(table: agent.Instructions, params, run: Path) -> dict[str, tuple]:
+    """{name: (params, table, gates)} of every condition."""
+    n = table.tokens.shape[0]
+    swapped = agent.Instructions(
+        jnp.roll(table.tokens, n // 2, axis=0), jnp.roll(table.mask, n // 2, axis=0), table.goal
+    )
+    return {
+        "full": (params, table, Gates.make()),
+        "text: another episode's instruction": (params, swapped, Gates.make()),
+        "objects: geometry gate off": (params, table, Gates.make(use_geometry=0.0)),
+        "depth: depth gate off": (params, table, Gates.make(use_depth=0.0)),
+        "pixels: RGB and depth at their mean": (blank_pixels(params, run), table, Gates.make()),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--episodes", type=int, default=0, help="0: the run's eval_episodes")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    run = Path(args.run)
+    for need in ("config.json", "normalization.json"):
+        if not (run / need).exists():
+            raise SystemExit(f"input_ablation: {run / need} does not exist (train the run first)")
+    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    episodes = args.episodes or cfg.train.eval_episodes
+    text = runs.load_text(run, cfg)
+    g, params = runs.load_policy(run, cfg)
+    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
+    table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    succ, rows = {}, []
+    for name, (p, tab, gates) in conditions(table, params, run).items():
+        c0 = rollout.mixture_carry(0.0, agent.policy_actor(g, p, tab, gates)[1], expert_lib.init())
+        res = demos.generate(env, episodes, min(cfg.train.eval_batch, episodes), cfg.seed,
+                             cfg.env.episode_steps, progress=False,
+                             actor=(agent.mixed_actor(env, g), c0), keep_obs=False)  # fmt: skip
+        succ[name] = np.asarray(res["success"], np.float64)
+        d, lo, hi = report.paired_bootstrap(succ["full"], succ[name])
+        diff = "-" if name == "full" else f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+        rows.append([name, report.fmt_rate(res["success"]),
+                     report.fmt(res["spatial_error_cm"]), diff])  # fmt: skip
+        print(rows[-1], flush=True)
+    stem = Path(args.out or RESULTS / f"input_ablation_{cfg.name}")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    cols = ["input taken away", "success % [Wilson 95 %]", "spatial error cm",
+            "minus full, points [bootstrap 95 %]"]  # fmt: skip
+    md = [provenance.header("Success with one input taken away at test time", cfg.name),
+          f"- run `{run}`: its final policy rolled out on {episodes} episodes of the seen "
+          f"split's eval bank (seed {cfg.seed}, {cfg.env.episode_steps} steps), the run's "
+          "final evaluation episodes, once per condition; success [Wilson 95 %], spatial "
+          "error mean ± 95 % Student-t, difference paired over the episodes",
+          f"- its training: {trained_as(cfg)}", "",
+          *report.markdown_table(cols, rows)]  # fmt: skip
+    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
