@@ -66,7 +66,7 @@ def load_summarizer(run_root: Path, cfg: Config):
     from svm_jax.checkpoint import PhaseCheckpoints
     from svm_jax.cotrl import summarizer as sm
 
-    g, s = nnx.split(sm.build(cfg, nnx.Rngs(0)))
+    g, s = stand_in(lambda: sm.build(cfg, nnx.Rngs(0)))  # restored below
     if not (Path(run_root) / "ckpt" / "summarizer" / "latest").exists():
         raise TrainingError(f"{run_root}: no summarizer checkpoint: run the summarizer phase first")
     state, _ = PhaseCheckpoints(run_root / "ckpt" / "summarizer").restore({"params": s})
@@ -84,7 +84,7 @@ def load_policy(
     from svm_jax.checkpoint import PhaseCheckpoints
     from svm_jax.models import build
 
-    g, params = nnx.split(build(cfg, nnx.Rngs(0)))
+    g, params = stand_in(lambda: build(cfg, nnx.Rngs(0)))  # restored below
     for phase in phases:
         if not (Path(run_root) / "ckpt" / phase / "latest").exists():
             continue

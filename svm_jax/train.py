@@ -61,7 +61,7 @@ from flax import nnx  # noqa: E402
 from svm_jax import compile_stats, sharding  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
-from svm_jax.runs import TrainingError, load_text  # noqa: E402
+from svm_jax.runs import TrainingError, load_text, stand_in  # noqa: E402
 
 PHASES = ("text", "demos", "summarizer", "pretrain", "dagger", "cotrl", "eval")
 HOST_PHASES = ("text", "demos", "summarizer", "eval")
@@ -579,7 +579,7 @@ def phase_dagger(run: Run, text) -> dict:
     from svm_jax.models import build
 
     cfg, t = run.cfg, run.cfg.train
-    g, params = nnx.split(build(cfg, nnx.Rngs(cfg.seed)))
+    g, params = stand_in(lambda: build(cfg, nnx.Rngs(cfg.seed)))  # restored
     tx = pretrain.make_optimizer(cfg)
     state, done = _dagger_start(run, tx, params)
     step = pretrain.make_bc_step(cfg, g, tx, run.mesh)
