@@ -231,6 +231,11 @@ class ModelConfig:
     false: only through the object tokens, each of which adds the mean of its pairs. At
     32 px and K = 8 that is 40 fused tokens instead of 104, and a pretraining step 1.7x
     cheaper on a CPU at the same success (BUILD_NOTES, "The tiny run's time")."""
+    pointed_pair: bool = False
+    """The object pointers also pool the pose of B relative to A (the pair (A, B)'s pose,
+    encoded at ``geometry.hand_features``' fixed scales, near field included): the
+    task's object-to-reference relation, which the hand features of A and B give only
+    at 25 cm resolution when both are far from the hand."""
     alpha_geo_init: float = 2.0
     """Initial weighting factor of spatial tokens in the step pooling (learned, > 0)."""
     prev_action: bool = False

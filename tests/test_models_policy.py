@@ -347,3 +347,30 @@ def test_pair_tokens_option_sets_the_fused_sequence_and_geometry_gate_removes_po
     on, off = Gates.make(), Gates.make(use_geometry=0.0)
     assert not np.allclose(enc(obs, on), enc(moved, on))  # the poses reach x_t ...
     np.testing.assert_array_equal(enc(obs, off), enc(moved, off))  # ... unless gated off
+
+
+def test_pointed_pair_pools_the_pose_of_b_relative_to_a_and_gates_remove_it(inputs):
+    cfg = replace(CFG, model=replace(CFG.model, pointed_pair=True))
+    policy = build(cfg, fast_rngs(0))
+    obs, tokens, mask, prev = inputs
+    enc = jax.jit(lambda o, g: policy.encode(o, tokens, mask, g, prev))
+    moved = obs._replace(poses=_other(obs, 22).poses)
+    on, off = Gates.make(), Gates.make(use_geometry=0.0)
+    assert not np.allclose(enc(obs, on), enc(moved, on))
+    np.testing.assert_array_equal(enc(obs, off), enc(moved, off))
+    # the step input reads the pairs' features only through w_A(i) w_B(j): every pair
+    # holding their pointer-weighted sum gives the same x_t, another value another x_t
+    h, hmask, kinds, text = policy.fused_tokens(obs, tokens, mask, on)
+    n, k = 2 * policy.grid**2, cfg.env.max_objects
+    objects, obj_on = h[:, n : n + k], hmask[:, n : n + k]
+    geo = normal(23, (B, k, 8)) * obj_on[..., None]
+    pair = normal(24, (B, k, k, 8))
+    step = lambda p: policy.fusion.step_input(  # noqa: E731
+        h, hmask, kinds, text, mask > 0.5, obs.proprio, prev, objects, obj_on, geo, p
+    )
+    x, logits = step(pair)
+    w = np.asarray(jax.nn.softmax(logits, axis=-1), np.float64)
+    ab = np.einsum("bi,bj,bijf->bf", w[:, 0], w[:, 1], np.asarray(pair, np.float64))
+    flat = jnp.broadcast_to(jnp.asarray(ab, jnp.float32)[:, None, None], pair.shape)
+    np.testing.assert_allclose(np.asarray(step(flat)[0]), np.asarray(x), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(np.asarray(step(flat + 1.0)[0]), np.asarray(x))

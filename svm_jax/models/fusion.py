@@ -19,7 +19,8 @@ The step input x_t pools H with the paper's modality-specific gates:
   each pools them by its softmax over the present objects (which objects the
   instruction names; the logits ``StepInput`` returns are what pretraining
   supervises, ``pretrain.pointer_loss``), and each also pools the named objects' own
-  hand features past the fusion;
+  hand features past the fusion; with ``ModelConfig.pointed_pair`` the two pointers also
+  pool the pose of B relative to A (the pair (A, B)'s, at the same fixed scales);
 * instruction-guided visual pooling: a learned query, shifted by that pooled
   instruction, attends over H; spatial tokens (depth, boxes, poses) get their
   softmax weight multiplied by alpha_geo (a learned scalar, > 0, initialised
@@ -119,6 +120,7 @@ class StepInput(nnx.Module):
         action_dim: int,
         alpha_geo: float,
         geo_dim: int,
+        pair_dim: int = 0,
         *,
         rngs: nnx.Rngs,
     ):
@@ -128,7 +130,7 @@ class StepInput(nnx.Module):
         self.text_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
         self.ptr_query = nnx.Linear(d, POINTERS * d, rngs=rngs)
         self.ptr_key = nnx.Linear(d, d, rngs=rngs)
-        self.pointed = MLP((POINTERS * geo_dim, d, d), rngs=rngs)
+        self.pointed = MLP((POINTERS * geo_dim + pair_dim, d, d), rngs=rngs)
         self.vis_query = nnx.Param(init(rngs.params(), (1, 1, d)))
         self.vis_ctx = nnx.Linear(d, d, rngs=rngs)
         self.vis_pool = MultiHeadAttention(d, d, d, num_heads, rngs=rngs)
@@ -150,13 +152,16 @@ class StepInput(nnx.Module):
         objects: jax.Array,
         obj_mask: jax.Array,
         geo: jax.Array,
+        pair_geo: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """h: [B, M, d]; h_mask: bool [B, M]; kinds: [M] token kinds (``TOKEN_KINDS``:
         depth, object and pair tokens are spatial); text: [B, L, d]; text_mask: bool
         [B, L]; proprio: [B, P]; prev_action: [B, 7]; objects: [B, K, d], H's object
         tokens; obj_mask: bool [B, K]; geo: [B, K, geo_dim], each object's own geometric
         features (zero where absent), which the pointers also pool, past the fusion, so the
-        action sees the named objects' poses directly. Returns x_t [B, d] and the pointer logits
+        action sees the named objects' poses directly; pair_geo: [B, K, K, pair_dim], each
+        pair's geometric features (zero where either is absent), of which the pointers pool
+        the pair (A, B) (None: none). Returns x_t [B, d] and the pointer logits
         [B, POINTERS, K] (-1e9 at absent objects)."""
         b, d = h.shape[0], h.shape[-1]
         spatial = (kinds > 0).astype(h.dtype)
@@ -168,6 +173,9 @@ class StepInput(nnx.Module):
         w = jax.nn.softmax(logits, axis=-1)
         o_pool = jnp.einsum("bpk,bkd->bpd", w, objects)
         g_pool = jnp.einsum("bpk,bkf->bpf", w, geo).reshape(b, -1)
+        if pair_geo is not None:  # the pair (A, B): weights w_A(i) w_B(j)
+            ab = jnp.einsum("bi,bj,bijf->bf", w[:, 0], w[:, 1], pair_geo)
+            g_pool = jnp.concatenate([g_pool, ab], axis=-1)
         q_v = self.vis_query[...] + self.vis_ctx(t_pool)
         bias = jnp.broadcast_to(spatial * self.log_alpha_geo[...], (b, spatial.shape[0]))
         v_pool = self.vis_pool(q_v, h, h_mask[:, None, :], logit_bias=bias)
@@ -194,6 +202,7 @@ class Fusion(nnx.Module):
         action_dim: int,
         alpha_geo: float,
         pair_tokens: bool,
+        pointed_pair: bool = False,
         rngs: nnx.Rngs,
     ):
         init = nnx.initializers.normal(0.02)
@@ -212,8 +221,9 @@ class Fusion(nnx.Module):
         )
         self.ln = nnx.LayerNorm(d, rngs=rngs)
         self.step_input = StepInput(
-            d, num_heads, proprio_dim, action_dim, alpha_geo, HAND_FEATURES, rngs=rngs
-        )
+            d, num_heads, proprio_dim, action_dim, alpha_geo, HAND_FEATURES,
+            HAND_FEATURES if pointed_pair else 0, rngs=rngs,
+        )  # fmt: skip
 
     def objects(
         self,

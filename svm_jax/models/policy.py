@@ -155,6 +155,7 @@ class Policy(nnx.Module):
         m = cfg.model
         self.action_dim = m.action_dim
         self.use_prev_action = m.prev_action
+        self.pointed_pair = m.pointed_pair
         self.grid = cfg.env.image_size // m.vit_patch
         self.vit = ViT(
             cfg.env.image_size,
@@ -182,6 +183,7 @@ class Policy(nnx.Module):
             action_dim=m.action_dim,
             alpha_geo=m.alpha_geo_init,
             pair_tokens=m.pair_tokens,
+            pointed_pair=m.pointed_pair,
             rngs=rngs,
         )
         self.decoder = make_decoder(cfg, rngs)
@@ -252,7 +254,8 @@ class Policy(nnx.Module):
 
     def _encode(self, obs, text, text_mask, gates, prev_action):
         """``encode`` on projected text (bool mask): (x_t, pointer logits)."""
-        obs = self.norm.obs(policy_obs(obs))
+        raw = policy_obs(obs)
+        obs = self.norm.obs(raw)
         h, mask, kinds = self._fused_tokens(obs, text, text_mask, gates)
         if prev_action is None or not self.use_prev_action:  # off: the layer sees zeros
             prev_action = jnp.zeros((h.shape[0], self.action_dim), h.dtype)
@@ -261,9 +264,13 @@ class Policy(nnx.Module):
         n, k = 2 * self.grid * self.grid, obs.box_mask.shape[-1]  # H = [rgb | depth | O | P]
         obj_on = mask[:, n : n + k]  # present and not gated off
         geo = hand_features(obs.hand_poses) * obj_on[..., None].astype(h.dtype)
+        pair_geo = None
+        if self.pointed_pair:  # each pair's pose (j relative to i), in the env's units
+            on = obj_on[:, :, None] & obj_on[:, None, :] & ~jnp.eye(k, dtype=bool)
+            pair_geo = hand_features(raw.poses) * on[..., None].astype(h.dtype)
         return self.fusion.step_input(
             h, mask, kinds, text, text_mask, obs.proprio, prev_action,
-            h[:, n : n + k], obj_on, geo,
+            h[:, n : n + k], obj_on, geo, pair_geo,
         )  # fmt: skip
 
     def encode_sequence(
