@@ -104,8 +104,9 @@ def load_policy(
 
 class CotrlContext(NamedTuple):
     """What CoT-RL needs of a run (``cotrl_context``): the training env, the policy's
-    graphdef and starting parameters, the frozen inputs, PPO's optimizer and the jitted
-    ``train_step`` / ``score_step`` (``cotrl.train_step.make_steps``)."""
+    graphdef and starting parameters, the frozen inputs, PPO's optimizer, the jitted
+    ``train_step`` / ``score_step`` (``cotrl.train_step.make_steps``) and the summarizer's
+    graphdef (its parameters are in ``frozen``)."""
 
     env: Any
     graphdef: nnx.GraphDef
@@ -114,6 +115,7 @@ class CotrlContext(NamedTuple):
     tx: Any
     train_step: Any
     score_step: Any
+    sum_graphdef: Any = None
 
 
 def cotrl_context(
@@ -150,4 +152,4 @@ def cotrl_context(
         frozen = sharding.place_replicated(frozen, mesh)
     tx = ppo.make_optimizer(cfg.cotrl)
     step, score = train_step.make_steps(cfg, env, g, sg, text.phi_graphdef, tx, mesh=mesh)
-    return CotrlContext(env, g, params, frozen, tx, step, score)
+    return CotrlContext(env, g, params, frozen, tx, step, score, sg)

@@ -112,3 +112,21 @@ def test_cotrl_sweep_is_one_program_and_a_slot_equals_its_train_steps_alone(part
     assert max(jax.tree.leaves(diff)) < 1e-3, diff
     moved = jax.tree.map(lambda a, b: float(np.abs(a - np.asarray(b)).max()), got, p1)
     assert max(jax.tree.leaves(moved)) > 1e-6
+
+
+@pytest.mark.slow
+def test_candidate_step_gives_the_score_steps_worlds_per_candidate(parts):
+    env, pg, pp, sg, fg, frozen = parts
+    c = CFG.cotrl
+    _, score = train_step.make_steps(CFG, env, pg, sg, fg, ppo.make_optimizer(c))
+    cand = train_step.make_candidate_step(CFG, env, pg, sg, fg)
+    key = jax.random.key(3)
+    m, s = jax.device_get(cand(pp, frozen, key)), jax.device_get(score(pp, frozen, key))
+    b, k = c.num_envs, c.beam_width
+    assert m["actions"].shape == (b, k, c.beam_horizon, 7)
+    for f in ("clip_score", "reward", "success", "spatial_error_cm"):
+        assert m[f].shape == (b, k), f
+    for f in ("clip_score", "reward", "success"):
+        np.testing.assert_allclose(m[f].mean(), s[f], rtol=1e-5, err_msg=f)
+    assert m["start_error_cm"].shape == (b,) and np.all(np.isfinite(m["start_error_cm"]))
+    assert np.all((m["bank_index"] >= 0) & (m["bank_index"] < len(env.bank)))

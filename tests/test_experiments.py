@@ -416,3 +416,25 @@ def test_phase_success_names_what_the_run_lacks(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["phase_success.py", "--run", str(tmp_path)])
     with pytest.raises(SystemExit, match="holds no policy checkpoint.*run the pretrain phase"):
         mod.main()
+
+
+def test_reward_validity_statistics_match_their_definitions():
+    rv = _script("reward_validity")
+    rng = np.random.default_rng(0)
+    score = np.round(rng.normal(size=40), 1)  # ties
+    ok = (rng.random(40) < 0.4).astype(float)
+    pos, neg = score[ok > 0], score[ok < 1]
+    pairs = (pos[:, None] > neg[None]).mean() + 0.5 * (pos[:, None] == neg[None]).mean()
+    assert rv.auc(score, ok) == pytest.approx(pairs)  # P(a success outscores a failure)
+    assert np.isnan(rv.auc(score, np.ones(40)))
+    progress = score + rng.normal(size=40)
+    from scipy import stats
+
+    assert rv.spearman(score, progress) == pytest.approx(stats.spearmanr(score, progress)[0])
+    assert np.isnan(rv.spearman(np.zeros(40), progress))
+    # groups (a world's candidates) in perfect rank agreement agree in every resample
+    groups = [np.asarray([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]) + i for i in range(10)]
+    p, lo, hi = rv.bootstrap(lambda a: rv.spearman(a[:, 0], a[:, 1]), groups)
+    assert p == pytest.approx(1.0) and lo == pytest.approx(1.0) and hi == pytest.approx(1.0)
+    p, lo, hi = rv.bootstrap(lambda a: rv.auc(a[:, 0], a[:, 2]), groups)
+    assert lo <= p <= hi

@@ -146,6 +146,33 @@ def make_steps(*args, **kwargs):
     return jax.jit(train_step, donate_argnums=(0,)), jax.jit(score_step)
 
 
+def make_candidate_step(
+    cfg: Config,
+    env: Any,
+    policy_graphdef: nnx.GraphDef,
+    sum_graphdef: nnx.GraphDef,
+    phi_graphdef: nnx.GraphDef,
+):
+    """jit(candidate_step(params, frozen, key) -> dict of arrays): the train step's reset,
+    prefix, beam search and reward (``make_steps``' worlds for the same key), per
+    candidate, for measuring what the reward tracks. Keys: actions [B, K, T, 7];
+    clip_score, reward, task_term, success, spatial_error_cm, subtasks [B, K] (the
+    candidate's world after its T steps); start_error_cm, bank_index [B] (the world the
+    beam search started from)."""
+    *_, candidates = _gated_fns(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, None)
+    full = Gates.make()
+
+    def candidate_step(params, frozen: Frozen, key: jax.Array) -> dict[str, jax.Array]:
+        out, _, r_metrics, start = candidates(params, frozen, key, full)
+        m = out.world.metrics
+        return {"actions": out.actions, **r_metrics,
+                **{f: m[f] for f in ("success", "spatial_error_cm", "subtasks")},
+                "start_error_cm": start.metrics["spatial_error_cm"],
+                "bank_index": start.info["ep"].index}  # fmt: skip
+
+    return jax.jit(candidate_step)
+
+
 def make_gated_steps(
     cfg: Config,
     env: Any,
@@ -166,6 +193,15 @@ def make_gated_steps(
     the gradients. Place ``ts`` with ``place_params`` and ``frozen`` / ``key`` with
     ``place_replicated``, so every call hits the one executable.
     """
+    train_step, score_step, _ = _gated_fns(
+        cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh
+    )
+    return train_step, score_step
+
+
+def _gated_fns(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh=None):
+    """(train_step, score_step, candidates) of ``make_gated_steps``; ``candidates(params,
+    frozen, key, gates) -> (beam out, rewards [B, K], reward metrics, start states [B])``."""
     c = cfg.cotrl
     b, k, t = c.num_envs, c.beam_width, c.beam_horizon
 
@@ -238,16 +274,16 @@ def make_gated_steps(
         out = jax.lax.stop_gradient(propose(params, k_beam, states, tt, tm, carry, prev, gates))
         out = sharding.constrain_batch(out, mesh)
         r, r_metrics = score(frozen, out, goal)
-        return out, r, r_metrics, (tt, tm, carry, prev, gates)
+        return out, r, r_metrics, (tt, tm, carry, prev, gates), states
 
     def score_step(params, frozen: Frozen, key: jax.Array, gates: Gates) -> dict[str, jax.Array]:
         """The step's reward metrics without the update (same keys -> same worlds)."""
-        out, _, r_metrics, _ = candidates(params, frozen, key, gates)
+        out, _, r_metrics, _, _ = candidates(params, frozen, key, gates)
         m = {name: jnp.mean(v) for name, v in r_metrics.items()}
         return m | {"success": jnp.mean(out.world.metrics["success"])}
 
     def train_step(ts: TrainState, frozen: Frozen, key: jax.Array, gates: Gates):
-        out, r, r_metrics, inputs = candidates(ts.params, frozen, key, gates)
+        out, r, r_metrics, inputs, _ = candidates(ts.params, frozen, key, gates)
         adv, ret = advantages(out, r)
 
         def epoch(cr, _):
@@ -265,7 +301,11 @@ def make_gated_steps(
         metrics["success"] = jnp.mean(out.world.metrics["success"])
         return TrainState(params, opt_state, ts.step + 1), metrics
 
-    return train_step, score_step
+    def candidates_of(params, frozen: Frozen, key: jax.Array, gates: Gates):
+        out, r, r_metrics, _, states = candidates(params, frozen, key, gates)
+        return out, r, r_metrics, states
+
+    return train_step, score_step, candidates_of
 
 
 def init_train_state(params: nnx.State, tx: optax.GradientTransformation) -> TrainState:

@@ -1,0 +1,201 @@
+"""Does CoT-RL's reward track the task? CLIPScore against progress and success.
+
+    python experiments/reward_validity.py --run RUN_DIR [--keys 16] [--episodes 64]
+        [--out STEM]
+
+From a trained run (its text stack, summarizer and final policy: ``runs.load_policy``):
+
+* beam candidates: ``--keys`` calls of CoT-RL's own reset, prefix, beam search and
+  reward (``train_step.make_candidate_step``: the train step's worlds for the same
+  keys), each B worlds x K candidates of T steps on the seen split's "train" bank, as
+  CoT-RL trains on them;
+* whole episodes: the expert, random actions and the policy on ``--episodes`` episodes
+  of the seen split's "eval" bank each (the evaluation's compiled rollout), every
+  episode's executed actions summarized and scored as a candidate is
+  (``refine.summary_embedding``: quantized, summarized greedily, embedded by phi,
+  CLIPScore against phi of the episode's instruction).
+
+Progress is the drop of the task's spatial error over the trajectory (cm: the world's
+error where it started minus where it ended; the error is the distance the task
+measures, e.g. push's gap between the objects' footprints). Per row: Spearman's rank
+correlation of CLIPScore with progress and the ROC-AUC of CLIPScore for success against
+failure, each with a 95 % percentile-bootstrap interval over worlds (a world's K
+candidates resampled together) or episodes. Writes STEM.md (default
+experiments/results/reward_validity_<preset>.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
+
+set_mjx_cpu_flags()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import provenance  # noqa: E402
+from phase_success import trained_as  # noqa: E402
+from scipy import stats  # noqa: E402
+
+from svm_jax import agent, report, runs  # noqa: E402
+from svm_jax import config as config_lib  # noqa: E402
+from svm_jax.cotrl import refine, reward, train_step  # noqa: E402
+from svm_jax.data import demos  # noqa: E402
+from svm_jax.env import expert as expert_lib  # noqa: E402
+from svm_jax.env import rollout, tabletop  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+BOOT = 2000
+
+
+def spearman(score: np.ndarray, progress: np.ndarray) -> float:
+    """Spearman's rho (nan where either side is constant)."""
+    if np.ptp(score) == 0 or np.ptp(progress) == 0:
+        return float("nan")
+    return float(stats.spearmanr(score, progress).statistic)
+
+
+def auc(score: np.ndarray, success: np.ndarray) -> float:
+    """ROC-AUC of score for success (1) against failure (0), ties counted half (the
+    Mann-Whitney U over n1 n0); nan without both outcomes."""
+    pos = success > 0.5
+    n1, n0 = int(pos.sum()), int((~pos).sum())
+    if n1 == 0 or n0 == 0:
+        return float("nan")
+    ranks = stats.rankdata(score)
+    return float((ranks[pos].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+
+
+def bootstrap(fn, groups: list[np.ndarray], seed: int = 0) -> tuple[float, float, float]:
+    """fn over the pooled units and its 95 % percentile interval, resampling groups (a
+    world's candidates, or one episode each) with replacement. groups: arrays [n_i, c]
+    of rows (score, progress, success)."""
+    pooled = np.concatenate(groups)
+    point = fn(pooled)
+    rng = np.random.default_rng(seed)
+    draws = [fn(np.concatenate([groups[i] for i in rng.integers(0, len(groups), len(groups))]))
+             for _ in range(BOOT)]  # fmt: skip
+    draws = np.asarray([d for d in draws if np.isfinite(d)])
+    if not np.isfinite(point) or len(draws) < BOOT // 2:
+        return point, float("nan"), float("nan")
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return point, float(lo), float(hi)
+
+
+def fmt_ci(v: tuple[float, float, float]) -> str:
+    p, lo, hi = v
+    if not np.isfinite(p):
+        return "-"
+    return f"{p:.2f}" + ("" if not np.isfinite(lo) else f" [{lo:.2f}, {hi:.2f}]")
+
+
+def row(name: str, groups: list[np.ndarray]) -> list[str]:
+    """A table row from groups of (CLIPScore, progress cm, success) rows."""
+    pooled = np.concatenate(groups)
+    s, p, ok = pooled[:, 0], pooled[:, 1], pooled[:, 2]
+    mean = lambda m: f"{s[m].mean():.3f}" if m.any() else "-"  # noqa: E731
+    return [name, str(len(pooled)), report.fmt_rate(ok), f"{p.mean():+.1f}",
+            fmt_ci(bootstrap(lambda a: spearman(a[:, 0], a[:, 1]), groups)),
+            fmt_ci(bootstrap(lambda a: auc(a[:, 0], a[:, 2]), groups)),
+            f"{mean(ok > 0.5)} / {mean(ok < 0.5)}"]  # fmt: skip
+
+
+def candidates(cfg, run: Path, text, g, params, keys: int) -> list[np.ndarray]:
+    """Per world of ``keys`` candidate steps: rows (CLIPScore, progress, success) [K, 3]."""
+    ctx = runs.cotrl_context(run, cfg, text, phases=("cotrl", "dagger", "pretrain"))
+    step = train_step.make_candidate_step(cfg, ctx.env, g, ctx.sum_graphdef, text.phi_graphdef)
+    out = []
+    for i in range(keys):
+        m = jax.device_get(
+            step(params, ctx.frozen, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))
+        )
+        prog = m["start_error_cm"][:, None] - m["spatial_error_cm"]
+        for w in range(prog.shape[0]):
+            out.append(np.stack([m["clip_score"][w], prog[w], m["success"][w]], -1))
+        print(f"candidates {i + 1}/{keys}", flush=True)
+    return out
+
+
+def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarray]]:
+    """{actor: one (CLIPScore, progress, success) row [1, 3] per episode}."""
+    env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
+    table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    learner = agent.policy_actor(g, params, table)[1]
+    batch = min(cfg.train.eval_batch, n)
+    # the error each episode starts from: generate's chunk keys, the rollout's reset key
+    start = jax.jit(
+        jax.vmap(lambda k: env.reset(jax.random.split(k)[0]).metrics["spatial_error_cm"])
+    )
+    chunk_keys = lambda i: jax.random.split(
+        jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i), batch
+    )  # noqa: E731
+    starts = np.concatenate([np.asarray(start(chunk_keys(i))) for i in range(-(-n // batch))])[:n]
+    sg, sp = runs.load_summarizer(run, cfg)
+    summ = jax.jit(
+        lambda a: refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, a, cfg)
+    )
+    rows = {}
+    for name, beta, rand in (("expert", 1.0, False), ("random", 0.0, True), ("policy", 0.0, False)):
+        c0 = rollout.mixture_carry(beta, learner, expert_lib.init(), random=rand)
+        res = demos.generate(env, n, batch, cfg.seed, cfg.env.episode_steps, progress=False,
+                             actor=(agent.mixed_actor(env, g), c0), keep_obs=False)  # fmt: skip
+        acts = res["executed"] * res["valid"][..., None]  # nothing after the episode ended
+        emb = np.concatenate([np.asarray(summ(jnp.asarray(acts[i : i + batch])))
+                              for i in range(0, n, batch)])  # fmt: skip
+        goal = np.asarray(table.goal)[res["bank_index"]]
+        clip = np.asarray(reward.clip_score(jnp.asarray(emb), jnp.asarray(goal), cfg.cotrl.clip_w))
+        prog = starts - res["spatial_error_cm"]
+        rows[name] = [np.asarray([[clip[i], prog[i], res["success"][i]]]) for i in range(n)]
+        print(name, report.fmt_rate(res["success"]), flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", required=True)
+    ap.add_argument("--keys", type=int, default=16, help="candidate steps (B worlds each)")
+    ap.add_argument("--episodes", type=int, default=64, help="episodes per actor")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args()
+    run = Path(args.run)
+    if not (run / "config.json").exists():
+        raise SystemExit(f"reward_validity: {run / 'config.json'} does not exist")
+    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    text = runs.load_text(run, cfg)
+    g, params = runs.load_policy(run, cfg)
+    eps = episodes(cfg, run, text, g, params, args.episodes)
+    cands = candidates(cfg, run, text, g, params, args.keys)
+    c = cfg.cotrl
+    rows = [row(f"beam candidates ({c.beam_width} per world, {c.beam_horizon} steps)", cands),
+            *(row(f"{name} episodes", eps[name]) for name in ("expert", "random", "policy")),
+            row("all episodes", [r for name in ("expert", "random", "policy") for r in eps[name]])]  # fmt: skip
+    stem = Path(args.out or RESULTS / f"reward_validity_{cfg.name}")
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    cols = ["trajectories", "n", "success % [Wilson 95 %]", "mean progress cm",
+            "Spearman(CLIPScore, progress) [95 %]", "ROC-AUC success [95 %]",
+            "CLIPScore success / failure"]  # fmt: skip
+    md = [provenance.header("CoT-RL's reward against task progress", cfg.name),
+          f"- run `{run}`, its final policy, text stack and summarizer. Beam candidates: "
+          f"{args.keys} calls of CoT-RL's own candidate step ({c.num_envs} worlds of the seen "
+          f"split's train bank, {c.rollout_steps} prefix steps, K {c.beam_width}, T "
+          f"{c.beam_horizon}); episodes: {args.episodes} of the seen split's eval bank per "
+          f"actor ({cfg.env.episode_steps} steps), their executed actions summarized as a "
+          f"candidate's (the summarizer reads the first {c.sum_max_runs} merged symbol runs)",
+          "- progress: the task's spatial error where the trajectory started minus where it "
+          "ended (cm); intervals: 95 % percentile bootstrap over worlds (a world's "
+          "candidates together) or episodes; '-' where a row has one outcome or constant scores",
+          f"- its training: {trained_as(cfg)}", "",
+          *report.markdown_table(cols, rows)]  # fmt: skip
+    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
