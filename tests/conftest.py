@@ -8,6 +8,7 @@ session here and shared by the test modules.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
 from svm_jax.xla_flags import set_mjx_cpu_flags
@@ -22,6 +23,21 @@ SHARED = {"test_expert_demos.py": "expert_demos", "test_train.py": "expert_demos
           "test_cotrl_clipscore.py": "expert_demos"}  # fmt: skip
 """Modules that share a costly session fixture (``expert_demos``: minutes of MJX
 compiling and rendering): one pytest-xdist worker runs them, so it is built once."""
+
+
+DEV_MODULES = ("torch", "transformers", "all_minilm_l6_v2", "nbformat", "nbclient")
+"""What the ``dev`` extra installs for the parity tests (transformers' PyTorch models,
+MiniLM's shipped weights) and the notebook tests. On a developer's machine without them
+those tests skip; under CI (``CI=true``) a missing one fails the run before any test."""
+
+
+def pytest_configure(config):
+    missing = [m for m in DEV_MODULES if importlib.util.find_spec(m) is None]
+    if os.environ.get("CI", "").lower() == "true" and missing:
+        raise pytest.UsageError(
+            f"CI=true, but {', '.join(missing)} (the dev extra) is not installed: the "
+            "parity and notebook tests would be skipped. pip install -e '.[dev]'"
+        )
 
 
 def pytest_collection_modifyitems(config, items):
