@@ -1,7 +1,7 @@
 """Does CoT-RL's reward track the task? CLIPScore against progress and success.
 
     python experiments/reward_validity.py --run RUN_DIR [--keys 16] [--episodes 64]
-        [--out STEM]
+        [--set cotrl.field=V ...] [--out STEM]
 
 From a trained run (its text stack, summarizer and final policy: ``runs.load_policy``):
 
@@ -13,7 +13,10 @@ From a trained run (its text stack, summarizer and final policy: ``runs.load_pol
   of the seen split's "eval" bank each (the evaluation's compiled rollout), every
   episode's executed actions summarized and scored as a candidate is
   (``refine.summary_embedding``: quantized, summarized greedily, embedded by phi,
-  CLIPScore against phi of the episode's instruction).
+  CLIPScore against phi of the episode's instruction); ``--episodes 0`` skips them.
+
+``--set`` overrides the run's config (e.g. ``cotrl.rollout_steps=48``: the candidates
+start after 48 policy steps, not from the reset).
 
 Progress is the drop of the task's spatial error over the trajectory (cm: the world's
 error where it started minus where it ended; the error is the distance the task
@@ -162,20 +165,24 @@ def main() -> None:
     ap.add_argument("--run", required=True)
     ap.add_argument("--keys", type=int, default=16, help="candidate steps (B worlds each)")
     ap.add_argument("--episodes", type=int, default=64, help="episodes per actor")
+    ap.add_argument("--set", nargs="*", default=[], metavar="SECTION.FIELD=V")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     run = Path(args.run)
     if not (run / "config.json").exists():
         raise SystemExit(f"reward_validity: {run / 'config.json'} does not exist")
     cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    cfg = config_lib.apply_overrides(cfg, args.set)
     text = runs.load_text(run, cfg)
     g, params = runs.load_policy(run, cfg)
-    eps = episodes(cfg, run, text, g, params, args.episodes)
+    actors = ("expert", "random", "policy") if args.episodes > 0 else ()
+    eps = episodes(cfg, run, text, g, params, args.episodes) if actors else {}
     cands = candidates(cfg, run, text, g, params, args.keys)
     c = cfg.cotrl
     rows = [row(f"beam candidates ({c.beam_width} per world, {c.beam_horizon} steps)", cands),
-            *(row(f"{name} episodes", eps[name]) for name in ("expert", "random", "policy")),
-            row("all episodes", [r for name in ("expert", "random", "policy") for r in eps[name]])]  # fmt: skip
+            *(row(f"{name} episodes", eps[name]) for name in actors)]  # fmt: skip
+    if actors:
+        rows.append(row("all episodes", [r for name in actors for r in eps[name]]))
     stem = Path(args.out or RESULTS / f"reward_validity_{cfg.name}")
     stem.parent.mkdir(parents=True, exist_ok=True)
     cols = ["trajectories", "n", "success % [Wilson 95 %]", "mean progress cm",
@@ -191,7 +198,8 @@ def main() -> None:
           "- progress: the task's spatial error where the trajectory started minus where it "
           "ended (cm); intervals: 95 % percentile bootstrap over worlds (a world's "
           "candidates together) or episodes; '-' where a row has one outcome or constant scores",
-          f"- its training: {trained_as(cfg)}", "",
+          f"- its training: {trained_as(cfg)}"
+          + (f"; overrides: {' '.join(args.set)}" if args.set else ""), "",
           *report.markdown_table(cols, rows)]  # fmt: skip
     Path(f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
