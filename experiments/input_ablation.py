@@ -40,7 +40,6 @@ set_mjx_cpu_flags()
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 from phase_success import trained_as  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
@@ -108,18 +107,15 @@ def main() -> None:
                      report.fmt(res["spatial_error_cm"]), diff])  # fmt: skip
         print(rows[-1], flush=True)
     stem = Path(args.out or RESULTS / f"input_ablation_{cfg.name}")
-    stem.parent.mkdir(parents=True, exist_ok=True)
     cols = ["input taken away", "success % [Wilson 95 %]", "spatial error cm",
             "minus full, points [bootstrap 95 %]"]  # fmt: skip
-    md = [provenance.header("Success with one input taken away at test time", cfg.name),
-          f"- run `{run}`: its final policy rolled out on {episodes} episodes of the seen "
-          f"split's eval bank (seed {cfg.seed}, {cfg.env.episode_steps} steps), the run's "
-          "final evaluation episodes, once per condition; success [Wilson 95 %], spatial "
-          "error mean ± 95 % Student-t, difference paired over the episodes",
-          f"- its training: {trained_as(cfg)}", "",
-          *report.markdown_table(cols, rows)]  # fmt: skip
-    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
+    notes = [f"- run `{run}`: its final policy rolled out on {episodes} episodes of the seen "
+             f"split's eval bank (seed {cfg.seed}, {cfg.env.episode_steps} steps), the run's "
+             "final evaluation episodes, once per condition; success [Wilson 95 %], spatial "
+             "error mean ± 95 % Student-t, difference paired over the episodes",
+             f"- its training: {trained_as(cfg)}"]  # fmt: skip
+    title = "Success with one input taken away at test time"
+    print(report.markdown_report(title, cfg.name, notes, cols, rows, f"{stem}.md"))
 
 
 if __name__ == "__main__":

@@ -29,7 +29,6 @@ from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
 set_mjx_cpu_flags()
 
-import provenance  # noqa: E402
 
 from svm_jax import agent, report, runs, train  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
@@ -95,17 +94,15 @@ def main() -> None:
                      f"{loss.get('mse', float('nan')):.4f}"])  # fmt: skip
         print(rows[-1], flush=True)
     stem = Path(args.out or RESULTS / f"learning_curve_{cfg.name}")
-    stem.parent.mkdir(parents=True, exist_ok=True)
     cols = ["pretraining steps", "success % [Wilson 95 %]", "spatial error cm",
             "BC MSE (last step)"]  # fmt: skip
-    md = [provenance.header("Success against pretraining steps", cfg.name),
-          f"- run `{run}` (its demonstrations, text stack and config), pretrained again in "
-          f"`{work}` to each step count, resumed from the previous; each policy rolled out "
-          f"alone on {args.episodes} episodes of the seen split's eval bank (seed "
-          f"{cfg.seed}, {cfg.env.episode_steps} steps), no CoT-RL; success [Wilson 95 %], "
-          "spatial error mean ± 95 % Student-t", "", *report.markdown_table(cols, rows)]  # fmt: skip
-    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
+    notes = [f"- run `{run}` (its demonstrations, text stack and config), pretrained again in "
+             f"`{work}` to each step count, resumed from the previous; each policy rolled out "
+             f"alone on {args.episodes} episodes of the seen split's eval bank (seed "
+             f"{cfg.seed}, {cfg.env.episode_steps} steps), no CoT-RL; success [Wilson 95 %], "
+             "spatial error mean ± 95 % Student-t"]  # fmt: skip
+    title = "Success against pretraining steps"
+    print(report.markdown_report(title, cfg.name, notes, cols, rows, f"{stem}.md"))
 
 
 if __name__ == "__main__":

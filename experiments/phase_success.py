@@ -23,7 +23,6 @@ from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
 set_mjx_cpu_flags()
 
-import provenance  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
@@ -80,17 +79,14 @@ def main() -> None:
                      report.fmt(res["spatial_error_cm"])])  # fmt: skip
         print(rows[-1], flush=True)
     stem = Path(args.out or RESULTS / f"phase_success_{cfg.name}")
-    stem.parent.mkdir(parents=True, exist_ok=True)
     cols = ["after phase", "its steps", "success % [Wilson 95 %]", "spatial error cm"]
-    md = [provenance.header("Success after each training phase", cfg.name),
-          f"- run `{run}`: each phase's latest checkpoint rolled out alone on {episodes} "
-          f"episodes of the seen split's eval bank (seed {cfg.seed}, "
-          f"{cfg.env.episode_steps} steps), the run's final evaluation episodes; success "
-          "[Wilson 95 %], spatial error mean ± 95 % Student-t",
-          f"- its training: {trained_as(cfg)}", "",
-          *report.markdown_table(cols, rows)]  # fmt: skip
-    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
+    notes = [f"- run `{run}`: each phase's latest checkpoint rolled out alone on {episodes} "
+             f"episodes of the seen split's eval bank (seed {cfg.seed}, "
+             f"{cfg.env.episode_steps} steps), the run's final evaluation episodes; success "
+             "[Wilson 95 %], spatial error mean ± 95 % Student-t",
+             f"- its training: {trained_as(cfg)}"]  # fmt: skip
+    title = "Success after each training phase"
+    print(report.markdown_report(title, cfg.name, notes, cols, rows, f"{stem}.md"))
 
 
 if __name__ == "__main__":

@@ -43,7 +43,6 @@ set_mjx_cpu_flags()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 from phase_success import trained_as  # noqa: E402
 from scipy import stats  # noqa: E402
 
@@ -184,25 +183,23 @@ def main() -> None:
     if actors:
         rows.append(row("all episodes", [r for name in actors for r in eps[name]]))
     stem = Path(args.out or RESULTS / f"reward_validity_{cfg.name}")
-    stem.parent.mkdir(parents=True, exist_ok=True)
     cols = ["trajectories", "n", "success % [Wilson 95 %]", "mean progress cm",
             "Spearman(CLIPScore, progress) [95 %]", "ROC-AUC success [95 %]",
             "CLIPScore success / failure"]  # fmt: skip
-    md = [provenance.header("CoT-RL's reward against task progress", cfg.name),
-          f"- run `{run}`, its final policy, text stack and summarizer. Beam candidates: "
-          f"{args.keys} calls of CoT-RL's own candidate step ({c.num_envs} worlds of the seen "
-          f"split's train bank, {c.rollout_steps} prefix steps, K {c.beam_width}, T "
-          f"{c.beam_horizon}); episodes: {args.episodes} of the seen split's eval bank per "
-          f"actor ({cfg.env.episode_steps} steps), their executed actions summarized as a "
-          f"candidate's (the summarizer reads the first {c.sum_max_runs} merged symbol runs)",
-          "- progress: the task's spatial error where the trajectory started minus where it "
-          "ended (cm); intervals: 95 % percentile bootstrap over worlds (a world's "
-          "candidates together) or episodes; '-' where a row has one outcome or constant scores",
-          f"- its training: {trained_as(cfg)}"
-          + (f"; overrides: {' '.join(args.set)}" if args.set else ""), "",
-          *report.markdown_table(cols, rows)]  # fmt: skip
-    Path(f"{stem}.md").write_text("\n".join(md) + "\n")
-    print("\n".join(md))
+    notes = [f"- run `{run}`, its final policy, text stack and summarizer. Beam candidates: "
+             f"{args.keys} calls of CoT-RL's own candidate step ({c.num_envs} worlds of the "
+             f"seen split's train bank, {c.rollout_steps} prefix steps, K {c.beam_width}, T "
+             f"{c.beam_horizon}); episodes: {args.episodes} of the seen split's eval bank per "
+             f"actor ({cfg.env.episode_steps} steps), their executed actions summarized as a "
+             f"candidate's (the summarizer reads the first {c.sum_max_runs} merged symbol runs)",
+             "- progress: the task's spatial error where the trajectory started minus where "
+             "it ended (cm); intervals: 95 % percentile bootstrap over worlds (a world's "
+             "candidates together) or episodes; '-' where a row has one outcome or constant "
+             "scores",
+             f"- its training: {trained_as(cfg)}"
+             + (f"; overrides: {' '.join(args.set)}" if args.set else "")]  # fmt: skip
+    title = "CoT-RL's reward against task progress"
+    print(report.markdown_report(title, cfg.name, notes, cols, rows, f"{stem}.md"))
 
 
 if __name__ == "__main__":

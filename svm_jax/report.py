@@ -168,6 +168,19 @@ def markdown_table(cols: list[str], rows: list) -> list[str]:
             *("| " + " | ".join(str(x) for x in cells(r)) + " |" for r in rows)]  # fmt: skip
 
 
+def markdown_report(
+    title: str, preset: str, notes: list[str], cols: list[str], rows: list,
+    path: str | Path | None = None,
+) -> str:  # fmt: skip
+    """A result file's text: ``header`` (generated provenance), the ``notes`` lines (what
+    was measured, how), then the table; written to ``path`` when given."""
+    text = "\n".join([header(title, preset), *notes, "", *markdown_table(cols, rows)]) + "\n"
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text)
+    return text
+
+
 def write_csv(path: str | Path, rows: list[dict]) -> None:
     """``rows`` (dicts with the same keys) as a CSV with a header line."""
     import csv

@@ -112,3 +112,15 @@ def test_markdown_table_and_csv_write_the_same_rows(tmp_path):
     report.write_csv(tmp_path / "t.csv", rows)
     back = list(csv.DictReader(open(tmp_path / "t.csv")))
     assert back == [{"cap": "8", "missed": "0"}, {"cap": "4", "missed": "13"}]
+
+
+def test_markdown_report_is_header_notes_then_table_and_writes_only_when_asked(tmp_path):
+    from svm_jax import report
+
+    text = report.markdown_report("T", "tiny", ["- note"], ["a", "b"], [[1, 2]])
+    lines = text.splitlines()
+    assert lines[0] == "# T" and any(x.startswith("- commit: ") for x in lines)
+    assert lines[-5:-2] == ["- note", "", "| a | b |"]
+    assert lines[-2:] == ["|---|---|", "| 1 | 2 |"] and not list(tmp_path.iterdir())
+    path = tmp_path / "sub" / "r.md"
+    assert report.markdown_report("T", "tiny", [], ["a"], [[1]], path) == path.read_text()
