@@ -40,13 +40,11 @@ set_mjx_cpu_flags()
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from phase_success import trained_as  # noqa: E402
+from phase_success import roll, trained_as  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
-from svm_jax.data import demos  # noqa: E402
-from svm_jax.env import expert as expert_lib  # noqa: E402
-from svm_jax.env import rollout, tabletop  # noqa: E402
+from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
 from svm_jax.models.normalize import with_statistics  # noqa: E402
 
@@ -96,10 +94,7 @@ def main() -> None:
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
     succ, rows = {}, []
     for name, (p, tab, gates) in conditions(table, params, run).items():
-        c0 = rollout.mixture_carry(0.0, agent.policy_actor(g, p, tab, gates)[1], expert_lib.init())
-        res = demos.generate(env, episodes, min(cfg.train.eval_batch, episodes), cfg.seed,
-                             cfg.env.episode_steps, progress=False,
-                             actor=(agent.mixed_actor(env, g), c0), keep_obs=False)  # fmt: skip
+        res = roll(env, cfg, g, agent.policy_actor(g, p, tab, gates)[1], episodes)
         succ[name] = np.asarray(res["success"], np.float64)
         d, lo, hi = report.paired_bootstrap(succ["full"], succ[name])
         diff = "-" if name == "full" else f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"

@@ -50,6 +50,15 @@ def trained_as(cfg) -> str:
             f"{cfg.cotrl.lr}; width {m.d_model}, pair tokens {m.pair_tokens}")  # fmt: skip
 
 
+def roll(env, cfg, graphdef, learner, episodes: int) -> dict:
+    """The policy whose ``policy_actor`` carry is ``learner`` on ``episodes`` of ``env``'s
+    bank through the evaluation's compiled rollout (``agent.mixed_actor`` at beta 0)."""
+    c0 = rollout.mixture_carry(0.0, learner, expert_lib.init())
+    return demos.generate(env, episodes, min(cfg.train.eval_batch, episodes), cfg.seed,
+                          cfg.env.episode_steps, progress=False,
+                          actor=(agent.mixed_actor(env, graphdef), c0), keep_obs=False)  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", required=True)
@@ -71,10 +80,7 @@ def main() -> None:
     rows = []
     for phase in trained:
         g, p = runs.load_policy(run, cfg, phases=(phase,))
-        c0 = rollout.mixture_carry(0.0, agent.policy_actor(g, p, table)[1], expert_lib.init())
-        res = demos.generate(env, episodes, min(cfg.train.eval_batch, episodes), cfg.seed,
-                             cfg.env.episode_steps, progress=False,
-                             actor=(agent.mixed_actor(env, g), c0), keep_obs=False)  # fmt: skip
+        res = roll(env, cfg, g, agent.policy_actor(g, p, table)[1], episodes)
         rows.append([phase, steps_of(run, phase), report.fmt_rate(res["success"]),
                      report.fmt(res["spatial_error_cm"])])  # fmt: skip
         print(rows[-1], flush=True)
