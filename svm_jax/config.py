@@ -235,7 +235,8 @@ class ModelConfig:
     """The object pointers also pool the pose of B relative to A (the pair (A, B)'s pose,
     encoded at ``geometry.hand_features``' fixed scales, near field included): the
     task's object-to-reference relation, which the hand features of A and B give only
-    at 25 cm resolution when both are far from the hand."""
+    at 25 cm resolution when both are far from the hand. Off: on the tiny preset it gave
+    35.2 % of 128 episodes against 39.8 without (``phase_success_tiny_pointed_pair.md``)."""
     alpha_geo_init: float = 2.0
     """Initial weighting factor of spatial tokens in the step pooling (learned, > 0)."""
     prev_action: bool = False
