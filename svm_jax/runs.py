@@ -115,7 +115,7 @@ class CotrlContext(NamedTuple):
     tx: Any
     train_step: Any
     score_step: Any
-    sum_graphdef: Any = None
+    sum_graphdef: Any
 
 
 def cotrl_context(
