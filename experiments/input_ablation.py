@@ -40,28 +40,29 @@ set_mjx_cpu_flags()
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from flax import nnx  # noqa: E402
 from phase_success import roll, trained_as  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
-from svm_jax.models.normalize import with_statistics  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 BLANK_STD = 1e9
 """The normalisation std that maps every pixel to 0 (its demonstration mean)."""
 
 
-def blank_pixels(params, run: Path):
-    """The policy's params with the RGB and depth std at ``BLANK_STD``."""
-    stats = json.loads((run / "normalization.json").read_text())
-    for f in ("rgb", "depth"):
-        stats[f]["std"] = [BLANK_STD] * len(stats[f]["std"])
-    return with_statistics(params, stats)
+def blank_pixels(graphdef, params):
+    """The policy's params with its RGB and depth normalisation std at ``BLANK_STD``
+    (the statistics the checkpoint carries, ``Policy.norm``)."""
+    policy = nnx.merge(graphdef, params, copy=True)  # the caller's params stay as they are
+    for stats in (policy.norm.rgb, policy.norm.depth):
+        stats.std[...] = jnp.full_like(stats.std[...], BLANK_STD)
+    return nnx.split(policy)[1]
 
 
-def conditions(table: agent.Instructions, params, run: Path) -> dict[str, tuple]:
+def conditions(table: agent.Instructions, graphdef, params) -> dict[str, tuple]:
     """{name: (params, table, gates)} of every condition."""
     n = table.tokens.shape[0]
     swapped = agent.Instructions(
@@ -72,7 +73,11 @@ def conditions(table: agent.Instructions, params, run: Path) -> dict[str, tuple]
         "text: another episode's instruction": (params, swapped, Gates.make()),
         "objects: geometry gate off": (params, table, Gates.make(use_geometry=0.0)),
         "depth: depth gate off": (params, table, Gates.make(use_depth=0.0)),
-        "pixels: RGB and depth at their mean": (blank_pixels(params, run), table, Gates.make()),
+        "pixels: RGB and depth at their mean": (
+            blank_pixels(graphdef, params),
+            table,
+            Gates.make(),
+        ),
     }
 
 
@@ -83,9 +88,10 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     run = Path(args.run)
-    for need in ("config.json", "normalization.json"):
-        if not (run / need).exists():
-            raise SystemExit(f"input_ablation: {run / need} does not exist (train the run first)")
+    if not (run / "config.json").exists():
+        raise SystemExit(
+            f"input_ablation: {run / 'config.json'} does not exist (train the run first)"
+        )
     cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
     episodes = args.episodes or cfg.train.eval_episodes
     text = runs.load_text(run, cfg)
@@ -93,7 +99,7 @@ def main() -> None:
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
     succ, rows = {}, []
-    for name, (p, tab, gates) in conditions(table, params, run).items():
+    for name, (p, tab, gates) in conditions(table, g, params).items():
         res = roll(env, cfg, g, agent.policy_actor(g, p, tab, gates)[1], episodes)
         succ[name] = np.asarray(res["success"], np.float64)
         d, lo, hi = report.paired_bootstrap(succ["full"], succ[name])

@@ -438,3 +438,21 @@ def test_reward_validity_statistics_match_their_definitions():
     assert p == pytest.approx(1.0) and lo == pytest.approx(1.0) and hi == pytest.approx(1.0)
     p, lo, hi = rv.bootstrap(lambda a: rv.auc(a[:, 0], a[:, 2]), groups)
     assert lo <= p <= hi
+
+
+def test_input_ablation_blanks_only_the_pixels_statistics_of_a_copy():
+    from flax import nnx
+
+    from svm_jax.config import get_preset
+    from svm_jax.models import build
+    from svm_jax.runs import stand_in
+
+    ia = _script("input_ablation")
+    g, params = stand_in(lambda: build(get_preset("tiny"), nnx.Rngs(0)))  # zeros
+    blank = ia.blank_pixels(g, params)
+    flat, flat_blank = dict(nnx.to_flat_state(params)), dict(nnx.to_flat_state(blank))
+    for path, v in flat.items():
+        pixels = path[:2] in (("norm", "rgb"), ("norm", "depth")) and path[-1] == "std"
+        want = ia.BLANK_STD if pixels else 0.0
+        np.testing.assert_array_equal(np.asarray(flat_blank[path][...]), want, err_msg=str(path))
+        np.testing.assert_array_equal(np.asarray(v[...]), 0.0)  # the given params unchanged
