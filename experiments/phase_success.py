@@ -6,7 +6,9 @@ Loads the run's latest checkpoint of each phase that has one (``ckpt/pretrain``,
 ``ckpt/dagger``, ``ckpt/cotrl``) and rolls each policy out, alone, on the run's final
 evaluation episodes: the seen split's "eval" bank, the run's seed, episode length and
 evaluation batch, through the evaluation's own compiled rollout (``agent.mixed_actor``
-at beta 0), so the last phase's row is the eval phase's policy row. Writes STEM.md
+at beta 0), so the last phase's row is the eval phase's policy row. With a moving
+average of the weights (``train.bc_ema``) the pretraining and DAgger rows come twice:
+the average (the policy the phase hands on) and the last step's weights. Writes STEM.md
 (default experiments/results/phase_success_<preset>.md).
 """
 
@@ -44,7 +46,8 @@ def trained_as(cfg) -> str:
     """The run's training settings that a phase's success depends on, in one line."""
     t, m = cfg.train, cfg.model
     return (f"{t.demo_episodes} demonstrations (DART {t.demo_noise}), {t.bc_steps} pretraining "
-            f"steps of {t.bc_batch} x {t.bc_window} at lr {t.bc_lr} ({t.bc_schedule}), "
+            f"steps of {t.bc_batch} x {t.bc_window} at lr {t.bc_lr} ({t.bc_schedule}, moving "
+            f"average {t.bc_ema or 'none'}), "
             f"{t.dagger_rounds} DAgger rounds of {t.dagger_episodes} episodes (beta "
             f"{t.dagger_beta}, {t.dagger_steps} steps), {t.cotrl_steps} CoT-RL steps at lr "
             f"{cfg.cotrl.lr}; width {m.d_model}, pair tokens {m.pair_tokens}")  # fmt: skip
@@ -79,11 +82,18 @@ def main() -> None:
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
     rows = []
     for phase in trained:
-        g, p = runs.load_policy(run, cfg, phases=(phase,))
-        res = roll(env, cfg, g, agent.policy_actor(g, p, table)[1], episodes)
-        rows.append([phase, steps_of(run, phase), report.fmt_rate(res["success"]),
-                     report.fmt(res["spatial_error_cm"])])  # fmt: skip
-        print(rows[-1], flush=True)
+        # with a moving average (train.bc_ema) also its last step's weights, on the same
+        # episodes: what the average adds
+        both = phase != "cotrl" and cfg.train.bc_ema > 0
+        for raw in (False, True) if both else (False,):
+            g, p = runs.load_policy(run, cfg, phases=(phase,), raw=raw)
+            res = roll(env, cfg, g, agent.policy_actor(g, p, table)[1], episodes)
+            name = f"{phase} (last step's weights)" if raw else phase
+            if both and not raw:
+                name = f"{phase} (moving average {cfg.train.bc_ema})"
+            rows.append([name, steps_of(run, phase), report.fmt_rate(res["success"]),
+                         report.fmt(res["spatial_error_cm"])])  # fmt: skip
+            print(rows[-1], flush=True)
     stem = Path(args.out or RESULTS / f"phase_success_{cfg.name}")
     cols = ["after phase", "its steps", "success % [Wilson 95 %]", "spatial error cm"]
     notes = [f"- run `{run}`: each phase's latest checkpoint rolled out alone on {episodes} "

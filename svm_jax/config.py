@@ -382,6 +382,10 @@ class TrainConfig:
     """Warmup steps of the cosine schedule."""
     bc_lr_end: float = 0.05
     """Final learning rate of the cosine schedule, as a fraction of ``bc_lr``."""
+    bc_ema: float = 0.0
+    """Decay of the parameters' moving average kept through pretraining and the DAgger
+    refits (``pretrain.track_ema``); the average is the policy the phases hand on (DAgger's
+    rollouts, CoT-RL, evaluation). 0 = none: the last step's parameters."""
     bc_nll_weight: float = 0.1
     """Weight of the Gaussian NLL that fits log-std (``pretrain.bounded_nll``: it trains the
     log-std head alone, residuals clipped at 10 std; 0 = MSE only)."""
@@ -746,6 +750,8 @@ def check(cfg: Config) -> None:
     t = cfg.train
     if t.dagger_rounds < 0:
         raise ConfigError(f"train.dagger_rounds: must be >= 0, got {t.dagger_rounds}")
+    if not 0.0 <= t.bc_ema < 1.0:
+        raise ConfigError(f"train.bc_ema: {t.bc_ema} is not in [0, 1)")
     if not 0.0 <= t.dagger_beta <= 1.0:
         raise ConfigError(f"train.dagger_beta: {t.dagger_beta} is not in [0, 1]")
 

@@ -239,20 +239,67 @@ def chunk_targets(actions: jax.Array, valid: jax.Array, h: int) -> tuple[jax.Arr
     return pad_a[:, idx], pad_v[:, idx]
 
 
+class EmaState(NamedTuple):
+    """``track_ema``'s state: the updates applied so far and the parameters' average."""
+
+    count: jax.Array
+    ema: Any
+
+
+def track_ema(decay: float) -> optax.GradientTransformation:
+    """A pass-through transformation whose state is an exponential moving average of the
+    parameters after each update (Polyak averaging, as Diffusion Policy and openpi's
+    training keep one): ``ema <- ema + (1 - d) * (params + updates - ema)`` with
+    ``d = min(decay, (1 + n) / (10 + n))`` after ``n`` updates (TensorFlow's
+    ``ExponentialMovingAverage`` warmup), so early averages do not hold the init. The
+    last element of a chain: ``updates`` must be the final ones."""
+
+    def init(params):
+        # a copy: the step donates params and its state, which must not share buffers
+        return EmaState(
+            jnp.zeros([], jnp.int32), jax.tree.map(lambda x: jnp.array(x, copy=True), params)
+        )
+
+    def update(updates, state, params=None):
+        if params is None:
+            raise ValueError("track_ema needs params: tx.update(grads, state, params)")
+        n = state.count + 1
+        d = jnp.minimum(decay, (1.0 + n) / (10.0 + n))
+        new = optax.apply_updates(params, updates)
+        # e + (1 - d)(p - e): a weight that does not move (the statistics) stays exact
+        ema = jax.tree.map(lambda e, p: (e + (1.0 - d) * (p - e)).astype(e.dtype), state.ema, new)
+        return updates, EmaState(n, ema)
+
+    return optax.GradientTransformation(init, update)
+
+
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
     """AdamW at train.bc_lr with global-norm clipping (cotrl.max_grad_norm); weight
-    decay skips the normalisation statistics (no gradient reaches them).
+    decay skips the normalisation statistics (no gradient reaches them). With
+    ``train.bc_ema`` > 0 the chain's last element keeps the parameters' moving average
+    (``track_ema``), which is the policy the phase hands on (``policy_params``).
 
     The learning rate lives in the optimizer state (``inject_hyperparams``), not
     in the compiled program: runs that differ only in it share one executable
     (and a persistent compilation cache entry).
     """
-    return optax.chain(
+    parts = [
         optax.clip_by_global_norm(cfg.cotrl.max_grad_norm),
         optax.inject_hyperparams(optax.adamw, static_args=("mask",))(
             learning_rate=cfg.train.bc_lr, weight_decay=cfg.cotrl.weight_decay, mask=decay_mask
         ),
-    )
+    ]
+    if cfg.train.bc_ema > 0:
+        parts.append(track_ema(cfg.train.bc_ema))
+    return optax.chain(*parts)
+
+
+def policy_params(state: dict) -> Any:
+    """The policy a pretraining or DAgger state ``{"params", "opt"}`` stands for: the
+    parameters' moving average when its optimizer keeps one (``train.bc_ema``), else
+    the parameters."""
+    last = state["opt"][-1]
+    return last.ema if isinstance(last, EmaState) else state["params"]
 
 
 def learning_rate(cfg: Config, i: int, total: int) -> float:
@@ -276,10 +323,11 @@ def learning_rate(cfg: Config, i: int, total: int) -> float:
 def with_learning_rate(opt_state: Any, lr: float) -> Any:
     """``opt_state`` of ``make_optimizer`` with its injected learning rate set to ``lr``,
     placed as the old value was (the compiled step sees the same committed input)."""
-    clip, adam = opt_state
+    adam = opt_state[1]
     old = adam.hyperparams["learning_rate"]
     new = jax.device_put(jnp.asarray(lr, old.dtype), old.sharding)
-    return (clip, adam._replace(hyperparams={**adam.hyperparams, "learning_rate": new}))
+    adam = adam._replace(hyperparams={**adam.hyperparams, "learning_rate": new})
+    return (opt_state[0], adam, *opt_state[2:])
 
 
 def bc_update(

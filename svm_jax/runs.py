@@ -55,11 +55,16 @@ def stand_in(build_fn) -> tuple[nnx.GraphDef, nnx.State]:
     """(graphdef, zero state) of the module ``build_fn()`` makes, shapes only
     (``nnx.eval_shape``: no initialiser runs): the inputs a program is compiled for
     before the trained values exist."""
+    g, shapes = nnx.split(nnx.eval_shape(build_fn))
+    return g, _zeros(shapes)
+
+
+def _zeros(shapes):
+    """Zeros of a tree of shapes (``jax.ShapeDtypeStruct`` leaves)."""
     import jax
     import jax.numpy as jnp
 
-    g, shapes = nnx.split(nnx.eval_shape(build_fn))
-    return g, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
 
 def load_summarizer(run_root: Path, cfg: Config):
@@ -78,9 +83,15 @@ def load_policy(
     cfg: Config,
     which: str = "latest",
     phases: tuple[str, ...] = ("cotrl", "dagger", "pretrain"),
+    raw: bool = False,
 ):
     """(graphdef, params) of the run's policy: the first of ``phases`` with a checkpoint
-    (by default after CoT-RL when it ran, else after DAgger, else after pretraining)."""
+    (by default after CoT-RL when it ran, else after DAgger, else after pretraining).
+    A pretraining or DAgger policy is its parameters' moving average when the run kept
+    one (``train.bc_ema``; ``raw``: the last step's parameters instead)."""
+    import jax
+
+    from svm_jax import pretrain
     from svm_jax.checkpoint import PhaseCheckpoints
     from svm_jax.models import build
 
@@ -90,15 +101,20 @@ def load_policy(
             continue
         ck = PhaseCheckpoints(Path(run_root) / "ckpt" / phase)
         if ck.latest_step() is not None:
+            target = {"params": params}
+            if phase in ("pretrain", "dagger") and cfg.train.bc_ema > 0:
+                target["opt"] = _zeros(jax.eval_shape(pretrain.make_optimizer(cfg).init, params))
             try:
-                state, _ = ck.restore({"params": params}, which)
+                state, _ = ck.restore(target, which)
             except (ValueError, KeyError, TypeError) as e:
                 raise TrainingError(
                     f"{run_root}/ckpt/{phase}: its parameters do not fit this policy "
                     f"(a checkpoint from another config or an older svm_jax, e.g. one "
                     f"without the normalisation statistics): {str(e)[:300]}"
                 ) from None
-            return g, state["params"]
+            return g, state["params"] if raw or "opt" not in state else pretrain.policy_params(
+                state
+            )
     raise TrainingError(f"{run_root}: no policy checkpoint under ckpt/{{{','.join(phases)}}}")
 
 

@@ -597,7 +597,8 @@ def phase_dagger(run: Run, text) -> dict:
                 env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="dagger")
                 table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
                 act, ex0 = mixed_actor(env, g), expert_lib.init()
-            _, pol0 = policy_actor(g, jax.device_put(sharding.to_host(state["params"])), table)
+            pol = pretrain.policy_params(state)  # the moving average, with train.bc_ema
+            _, pol0 = policy_actor(g, jax.device_put(sharding.to_host(pol)), table)
             _dagger_round(run, env, act, rollout.mixture_carry(beta, pol0, ex0), r)
             _kill_point("dagger_rollout", r)
         sharding.barrier(f"dagger round {r}")

@@ -115,7 +115,8 @@ def cache(tmp_path_factory):
 
 
 def test_resume_after_kill_9_matches_an_uninterrupted_run(tmp_path, prepared, cache):
-    a, b = _copy(prepared, tmp_path / "a"), _copy(prepared, tmp_path / "b")
+    # with a moving average of the weights: it is checkpointed and resumed with the rest
+    a, b = _copy(prepared, tmp_path / "a", bc_ema=0.9), _copy(prepared, tmp_path / "b", bc_ema=0.9)
     ra = _train(["--resume", str(a), *PRETRAIN], cache)  # uninterrupted
     assert ra.returncode == 0, ra.stderr[-3000:]
     rb = _train(["--resume", str(b), *PRETRAIN], cache | {"SVM_JAX_KILL_AT": "pretrain:2"})
@@ -130,6 +131,8 @@ def test_resume_after_kill_9_matches_an_uninterrupted_run(tmp_path, prepared, ca
     for x, y in zip(ma, mb, strict=True):  # CPU: bitwise the same computation
         assert x == y, (x, y)
     # the demonstrations' normalisation statistics: in the run directory and the checkpoint
+    import jax
+
     from svm_jax.models import normalize
     from svm_jax.runs import load_policy
 
@@ -139,6 +142,17 @@ def test_resume_after_kill_9_matches_an_uninterrupted_run(tmp_path, prepared, ca
     for f in normalize.FIELDS:
         np.testing.assert_allclose(params["norm"][f]["std"][...], stats[f]["std"], rtol=1e-6)
     assert np.asarray(stats["depth"]["std"]).min() > 0.01  # depth in metres varies
+    # the policy is the weights' average, not the last step's weights (raw=True); the
+    # two runs' averages are equal, and the statistics (no gradient) average to themselves
+    _, last = load_policy(b, cfg, raw=True)
+    _, avg_a = load_policy(a, cfg)
+    pairs = zip(jax.tree.leaves(params), jax.tree.leaves(last), strict=True)
+    moved = [not np.allclose(x, y) for x, y in pairs]
+    assert sum(moved) > len(moved) // 2, (sum(moved), len(moved))
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(avg_a), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for f in normalize.FIELDS:
+        np.testing.assert_array_equal(params["norm"][f]["std"][...], last["norm"][f]["std"][...])
 
 
 def test_nan_loss_stops_naming_phase_and_step_and_keeps_the_checkpoint(tmp_path, prepared, cache):
@@ -219,6 +233,37 @@ def test_the_cosine_schedule_warms_up_decays_to_its_end_and_is_an_input_of_the_s
     # the rate reaches the update: AdamW's first step moves each weight by about lr
     upd, _ = tx.update({"w": jax.numpy.full((3,), 0.3)}, new, params)
     np.testing.assert_allclose(-np.asarray(upd["w"]), 2.5e-4, rtol=1e-3)
+
+
+def test_the_moving_average_of_the_weights_matches_a_float64_reference():
+    """``pretrain.track_ema`` after AdamW: TensorFlow's warmup min(d, (1+n)/(10+n)), the
+    average of the parameters after each update; the learning rate can still be set."""
+    import jax
+    import optax
+
+    from svm_jax import pretrain
+
+    cfg = config_lib.apply_overrides(config_lib.get_preset("tiny"), ["train.bc_ema=0.95"])
+    rng = np.random.default_rng(0)
+    params = {"w": jax.numpy.asarray(rng.normal(size=(4, 3)), jax.numpy.float32)}
+    tx = pretrain.make_optimizer(cfg)
+    opt = pretrain.with_learning_rate(tx.init(params), 3e-2)
+    want, p = np.asarray(params["w"], np.float64), params
+    for n in range(1, 31):
+        upd, opt = tx.update({"w": jax.numpy.asarray(rng.normal(size=(4, 3)))}, opt, p)
+        p = optax.apply_updates(p, upd)
+        d = min(0.95, (1 + n) / (10 + n))
+        want = d * want + (1 - d) * np.asarray(p["w"], np.float64)
+    got = pretrain.policy_params({"params": p, "opt": opt})["w"]
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-6)
+    assert int(opt[-1].count) == 30 and not np.allclose(np.asarray(got), np.asarray(p["w"]))
+    assert float(opt[1].hyperparams["learning_rate"]) == pytest.approx(3e-2)
+    # without it the policy is the parameters themselves
+    none = pretrain.make_optimizer(config_lib.get_preset("tiny"))
+    assert pretrain.policy_params({"params": p, "opt": none.init(p)}) is p
+    for bad in ("train.bc_ema=1", "train.bc_ema=-0.1"):
+        with pytest.raises(config_lib.ConfigError, match=r"train\.bc_ema"):
+            config_lib.apply_overrides(config_lib.get_preset("tiny"), [bad])
 
 
 @pytest.mark.slow  # the CoT-RL step's compile: ~4 min on 2 cores
