@@ -130,3 +130,28 @@ def test_candidate_step_gives_the_score_steps_worlds_per_candidate(parts):
         np.testing.assert_allclose(m[f].mean(), s[f], rtol=1e-5, err_msg=f)
     assert m["start_error_cm"].shape == (b,) and np.all(np.isfinite(m["start_error_cm"]))
     assert np.all((m["bank_index"] >= 0) & (m["bank_index"] < len(env.bank)))
+
+
+@pytest.mark.slow
+def test_the_refined_rollout_with_one_candidate_acts_as_the_policy(parts):
+    """``refine.make_refined_rollout`` with K = 1 (the mean candidate: beam search keeps
+    the most probable child) executes what the policy alone does on the same episodes:
+    searches every T steps, the decoder state following the env's observations."""
+    from svm_jax import agent
+    from svm_jax.env import rollout
+
+    env, pg, pp, sg, fg, frozen = parts
+    one = replace(CFG, cotrl=replace(CFG.cotrl, beam_width=1))
+    steps, keys = 6, jax.random.split(jax.random.key(5), 2)
+    run = refine.make_refined_rollout(one, env, pg, sg, fg, steps)
+    final, scores = jax.device_get(run(keys, pp, frozen, env.variant))
+    assert scores.shape == (2, steps // CFG.cotrl.beam_horizon, 1)
+    table = agent.Instructions(frozen.text_tokens, frozen.text_mask, frozen.goal_emb)
+    act, carry0 = agent.policy_actor(pg, pp, table)
+    plain, _ = jax.device_get(jax.jit(rollout.make_rollout(env, act, steps, False))(keys, carry0))
+    np.testing.assert_array_equal(final.info["ep"].index, plain.info["ep"].index)
+    np.testing.assert_allclose(final.pipeline_state.qpos, plain.pipeline_state.qpos, atol=1e-4)
+    for m in ("success", "spatial_error_cm"):
+        np.testing.assert_allclose(final.metrics[m], plain.metrics[m], atol=1e-3)
+    with pytest.raises(ValueError, match="beam_horizon"):
+        refine.make_refined_rollout(one, env, pg, sg, fg, steps + 1)

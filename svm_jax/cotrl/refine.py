@@ -4,8 +4,9 @@ From the current world, ``beam.beam_search_env`` proposes K candidate action
 sequences of horizon T (run in K MJX copies of the world); each is quantized,
 summarized and embedded by the frozen phi, and the candidate whose summary is
 closest to the instruction (CLIPScore) is chosen. The caller executes its T
-actions (receding horizon: search again after them). ``summary_embedding`` is
-the same path the CoT-RL reward takes in ``train_step``.
+actions (receding horizon: search again after them); ``make_refined_rollout`` is
+that loop over whole episodes. ``summary_embedding`` is the same path the CoT-RL
+reward takes in ``train_step``.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from svm_jax.config import Config
 from svm_jax.cotrl import beam, reward, summarizer
 from svm_jax.cotrl import quantize as q
 from svm_jax.env import tabletop
+from svm_jax.env.rollout import freeze_metrics
 from svm_jax.models.fusion import Gates
 
 
@@ -79,3 +81,58 @@ def make_best_of_k(
         return Choice(jnp.clip(out.actions[best], -1.0, 1.0), scores, best)
 
     return jax.jit(choose)
+
+
+def make_refined_rollout(
+    cfg: Config,
+    env: Any,
+    policy_graphdef: nnx.GraphDef,
+    sum_graphdef: nnx.GraphDef,
+    phi_graphdef: nnx.GraphDef,
+    steps: int,
+):
+    """jit(run(keys [B], params, frozen, variant) -> (final State, clip_scores [B, P, K])):
+    whole episodes acted by best-of-K with a receding horizon. Every ``beam_horizon`` T
+    control steps each world searches (``make_best_of_k``) from its current state and
+    executes the chosen candidate's T actions in the env; between searches the policy's
+    decoder state follows the observations the env returns (the policy's encoder and
+    step, its own action unused), so the next search starts from the episode's history.
+    P = steps / T searches. Episodes are those of ``rollout.make_rollout`` for the same
+    keys (the reset key is the first half of each key), so a plain policy rollout of the
+    same keys is the paired baseline; metrics stop changing once an episode is done.
+    With one candidate (``beam_width`` 1: the policy's mean) it acts as the policy."""
+    from svm_jax.cotrl.beam import policy_obs
+
+    t = cfg.cotrl.beam_horizon
+    if steps % t:
+        raise ValueError(f"refined rollout: steps {steps} is not a multiple of beam_horizon {t}")
+    choose = make_best_of_k(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef)
+    gates = Gates.make()
+
+    def one(key, params, frozen, variant):
+        k_reset, k_act = jax.random.split(key)
+        state = env.reset_in(variant, k_reset)
+        policy = nnx.merge(policy_graphdef, params)
+
+        def search(c, k):
+            state, dec, prev, alive = c
+            choice = choose(params, frozen, state, dec, prev, k)
+
+            def step(c, a):
+                state, dec, prev, alive = c
+                i = state.info["ep"].index
+                obs = jax.tree.map(lambda x: x[None], policy_obs(state.obs))
+                x = policy.encode(obs, frozen.text_tokens[i][None], frozen.text_mask[i][None],
+                                  gates, prev[None])  # fmt: skip
+                dec, _ = policy.step(dec, x)
+                nxt, alive = freeze_metrics(state, env.step(state, a), alive)
+                return (nxt, dec, a, alive), None
+
+            c, _ = jax.lax.scan(step, (state, dec, prev, alive), choice.actions)
+            return c, choice.clip_scores
+
+        c0 = (state, policy.init_carry(1), jnp.zeros((7,), jnp.float32), jnp.ones(()))
+        (state, *_), scores = jax.lax.scan(search, c0, jax.random.split(k_act, steps // t))
+        return state, scores
+
+    return jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))

@@ -37,6 +37,14 @@ class Labelled(NamedTuple):
     followed: jax.Array
 
 
+def freeze_metrics(state: State, nxt: State, alive: jax.Array) -> tuple[State, jax.Array]:
+    """(``nxt`` with ``state``'s metrics once the episode was done, alive after the step):
+    a finished episode keeps stepping but its success and error stop changing."""
+    frozen = jax.tree.map(lambda a, b: jnp.where(alive > 0, a, b), nxt.metrics, state.metrics)
+    nxt = nxt.replace(metrics=frozen)
+    return nxt, alive * (1.0 - nxt.done)
+
+
 def make_rollout(
     env: TabletopEnv,
     act: ActFn,
@@ -78,12 +86,8 @@ def make_rollout(
                 executed = jnp.clip(executed + noise, -1.0, 1.0)
             nxt = env.step(state, executed)
             out = (state.obs if record_obs else None, action, nxt.reward, alive)
-            frozen = jax.tree.map(
-                lambda a, b: jnp.where(alive > 0, a, b), nxt.metrics, state.metrics
-            )
-            nxt = nxt.replace(metrics=frozen)
-            alive = alive * (1.0 - nxt.done)
-            return (nxt, carry, alive), out
+            nxt, alive_next = freeze_metrics(state, nxt, alive)
+            return (nxt, carry, alive_next), out
 
         keys = jax.random.split(k_act, steps)
         (state, _, _), (obs, action, reward, valid) = jax.lax.scan(
