@@ -74,7 +74,7 @@ def best_of_k_row(cfg, env, pg, pp, sg, fg, frozen, table, reps: int) -> dict:
     act, carry0 = policy_actor(pg, pp, table)
     step = jax.jit(act)
     choose = refine.make_best_of_k(cfg, env, pg, sg, fg)
-    _, dec, prev = carry0
+    _, dec, prev, _ = carry0
     c = cfg.cotrl
     return {
         "bench": "train_step", "what": "best_of_k", "beam_width": c.beam_width,
