@@ -107,12 +107,20 @@ class Evaluator:
         table = agent.instruction_table(self.text, bank.instructions, self.cfg.text.max_len)
         ex0 = expert_lib.init()
 
+        what = ", ".join(f"{k}={v}" for k, v in overrides.items()) or "as trained"
+        bar = report.progress(self.episodes * (len(self.policies) + 2), f"{split} ({what})",
+                              unit="episode")  # fmt: skip
+
+        def compiling():
+            bar.set_postfix_str(f"compiling the {split} rollout (once per split; minutes on a CPU)")
+
         def roll(graphdef, learner0, beta, random=False, keep_obs=False):
             act = agent.mixed_actor(env, graphdef)
             c0 = rollout.mixture_carry(beta, learner0, ex0, random)
             res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
                                  progress=False, actor=(act, c0), variant=variant,
-                                 keep_obs=keep_obs)  # fmt: skip
+                                 keep_obs=keep_obs, on_compile=compiling,
+                                 on_progress=lambda n: (bar.set_postfix_str(""), bar.update(n)))  # fmt: skip
             if keep_obs:
                 res["frames"] = res["rgb"][:gif]
             return {k: v for k, v in res.items() if k in SCALARS or k == "frames"}
@@ -123,6 +131,7 @@ class Evaluator:
         g, c = carries[0]  # the references' learner carry: shapes only, never run
         out["expert"] = roll(g, c, 1.0)
         out["random"] = roll(g, c, 0.0, random=True)
+        bar.close()
         return out
 
 

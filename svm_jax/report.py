@@ -160,6 +160,16 @@ def header(title: str, preset: str, argv: list[str] | None = None) -> str:
 # --------------------------------------------------------------------------- tables
 
 
+def progress(total: int, desc: str, initial: int = 0, unit: str = "it"):
+    """A tqdm bar on stderr with its rate and ETA; on a terminal it redraws in place,
+    elsewhere (logs, CI) it prints a line at most every 2 seconds."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, mininterval=2.0,
+                dynamic_ncols=True, disable=None if sys.stderr.isatty() else False,
+                file=sys.stderr)  # fmt: skip
+
+
 def markdown_table(cols: list[str], rows: list) -> list[str]:
     """A markdown table's lines: header, rule and one line per row; a row is a dict
     keyed by ``cols`` or a sequence in their order."""

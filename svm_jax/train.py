@@ -45,7 +45,6 @@ import math
 import os
 import shutil
 import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -58,7 +57,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from svm_jax import compile_stats, sharding  # noqa: E402
+from svm_jax import compile_stats, report, sharding  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
 from svm_jax.runs import TrainingError, load_text, stand_in  # noqa: E402
@@ -226,10 +225,7 @@ class Run:
 
 
 def _progress(total: int, desc: str, initial: int = 0):
-    from tqdm import tqdm
-
-    return tqdm(total=total, initial=initial, desc=desc, mininterval=2.0, dynamic_ncols=True,
-                disable=None if sys.stderr.isatty() else False, file=sys.stderr)  # fmt: skip
+    return report.progress(total, desc, initial)
 
 
 def _kill_point(phase: str, step: int) -> None:

@@ -74,10 +74,12 @@ def test_demos_round_trip_through_disk_and_loader(run, tmp_path):
 
 def test_keep_obs_false_copies_no_observations_and_reuses_the_program(run):
     env, data = run
-    before = len(demos._ROLLOUTS)
+    before, done, compiles = len(demos._ROLLOUTS), [], []
     again = demos.generate(env, 4, 4, seed=0, steps=env.cfg.episode_steps, progress=False,
-                           keep_obs=False)  # fmt: skip
+                           keep_obs=False, on_progress=done.append,
+                           on_compile=lambda: compiles.append(1))  # fmt: skip
     assert len(demos._ROLLOUTS) == before  # the recording program, not a new one
+    assert done == [4] and compiles == []  # one update a chunk; compiled by the fixture
     assert not set(demos.OBS_FIELDS) & set(again) and "rgb" not in again
     for f in ("success", "spatial_error_cm", "bank_index", "actions"):
         np.testing.assert_array_equal(again[f], data[f], err_msg=f)

@@ -82,6 +82,12 @@ def _compiled(env: tabletop.TabletopEnv, act: rollout.ActFn, steps: int, record_
     return _ROLLOUTS[key][2]
 
 
+def _first_call(run) -> bool:
+    """Whether ``run`` (a ``_compiled`` program) has not been called in this process: its
+    first call traces and compiles it (or loads it from the persistent cache)."""
+    return run._cache_size() == 0
+
+
 def generate(
     env: tabletop.TabletopEnv,
     episodes: int,
@@ -96,6 +102,8 @@ def generate(
     variant: tabletop.Variant | None = None,
     record_executed: bool = True,
     keep_obs: bool = True,
+    on_progress: Callable[[int], None] | None = None,
+    on_compile: Callable[[], None] | None = None,
 ) -> dict[str, np.ndarray]:
     """Roll the expert (or ``actor``) out on ``episodes`` bank draws; numpy arrays as on disk.
 
@@ -108,6 +116,9 @@ def generate(
     its ``executed`` actions and ``followed`` flags, unless ``record_executed`` is false.
     ``keep_obs`` false leaves a recording rollout's observations on the device (the
     program is the one that records them; nothing is copied to the host).
+    ``on_progress(n)`` is called with the episodes of each finished chunk (a progress
+    bar's update), ``on_compile()`` before a chunk that compiles the rollout (its first
+    call in this process: minutes on a CPU).
     """
     act, carry0 = actor or expert_actor(env)
     run = _compiled(env, act, steps, record_obs)
@@ -121,6 +132,8 @@ def generate(
     n_chunks = -(-episodes // batch)
     for i in range(len(done_chunks), n_chunks):
         k = jax.random.fold_in(jax.random.PRNGKey(seed), i)
+        if on_compile is not None and _first_call(run):
+            on_compile()
         final, traj = run(jax.random.split(k, batch), carry0, variant)
         n = min(batch, episodes - i * batch)
         ep = final.info["ep"]
@@ -143,6 +156,8 @@ def generate(
             chunks[name].append(v)
         if on_chunk is not None:
             on_chunk(i, chunk)
+        if on_progress is not None:
+            on_progress(n)
         if progress:
             done = min((i + 1) * batch, episodes)
             rate = np.concatenate(chunks["success"]).mean()
