@@ -39,7 +39,7 @@ import optax  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.agent import instruction_table  # noqa: E402
-from svm_jax.cotrl import beam, ppo, refine, reward  # noqa: E402
+from svm_jax.cotrl import beam, ppo, refine, reward, train_step  # noqa: E402
 from svm_jax.cotrl import quantize as q  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
@@ -57,13 +57,15 @@ def setup(run: Path):
     table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(7), B))
     idx = states.info["ep"].index
-    world = (beam.policy_obs(states.obs), table.tokens[idx], table.mask[idx], table.goal[idx])
+    obs = beam.policy_obs(states.obs)
+    objects = train_step.object_table(env.bank)
+    world = (obs, table.tokens[idx], table.mask[idx], table.goal[idx], objects[idx])
     return cfg, text, (g, p0), (sg, sp), world
 
 
 def make(cfg, text, policy, summ, world, horizon, include_mean, lr, epochs):
     """(optimizer, jit(step(params, opt, key)), jit(score(params, key) -> rewards, symbols))."""
-    c, (g, _), (sg, sp), (obs, tt, tm, goal) = cfg.cotrl, policy, summ, world
+    c, (g, _), (sg, sp), (obs, tt, tm, goal, objects) = cfg.cotrl, policy, summ, world
     gates, t = Gates.make(), horizon
 
     def candidates(params, key):
@@ -73,7 +75,10 @@ def make(cfg, text, policy, summ, world, horizon, include_mean, lr, epochs):
         )  # fmt: skip
         out = jax.vmap(one)(jax.random.split(key, B), obs, tt, tm)
         acts = out.actions.reshape(B * K, t, 7)
-        emb = refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, acts, cfg)
+        # the imagined world does not move: every candidate ends where it started
+        end = jax.tree.map(lambda a: jnp.broadcast_to(a[:, None], (B, K, *a.shape[1:])), obs)
+        w = refine.candidate_world(cfg, objects, jnp.arange(B), obs, end)
+        emb = refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, acts, cfg, w)
         r = reward.clip_score(emb.reshape(B, K, -1), goal[:, None], c.clip_w)
         executed = tabletop.executed(out.actions, cfg.env.upright)
         symbols, _, _ = q.quantize_runs(executed, None, c.quant_deadband)

@@ -49,6 +49,7 @@ from scipy import stats  # noqa: E402
 from svm_jax import agent, report, runs  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.cotrl import refine, reward, train_step  # noqa: E402
+from svm_jax.cotrl import summarizer as sm  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
@@ -141,16 +142,25 @@ def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarr
     starts = np.concatenate([np.asarray(start(chunk_keys(i))) for i in range(-(-n // batch))])[:n]
     sg, sp = runs.load_summarizer(run, cfg)
     summ = jax.jit(
-        lambda a: refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, a, cfg)
+        lambda a, w: refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, a, cfg, w)
     )
+    bank = env.bank
     rows = {}
     for name, beta, rand in (("expert", 1.0, False), ("random", 0.0, True), ("policy", 0.0, False)):
         c0 = rollout.mixture_carry(beta, learner, expert_lib.init(), random=rand)
         res = demos.generate(env, n, batch, cfg.seed, cfg.env.episode_steps, progress=False,
-                             actor=(agent.mixed_actor(env, g), c0), keep_obs=False)  # fmt: skip
+                             actor=(agent.mixed_actor(env, g), c0), keep_obs=cfg.cotrl.sum_world)  # fmt: skip
         acts = res["executed"] * res["valid"][..., None]  # nothing after the episode ended
-        emb = np.concatenate([np.asarray(summ(jnp.asarray(acts[i : i + batch])))
-                              for i in range(0, n, batch)])  # fmt: skip
+        world = None
+        if cfg.cotrl.sum_world:  # the episode's first observation and its last
+            last = np.maximum(res["valid"].sum(1).astype(int) - 1, 0)
+            bi = res["bank_index"]
+            world = sm.episode_world(res, np.arange(n), np.zeros(n, int), last,
+                                     [bank.scenes[i] for i in bi], bank.on_table[bi])  # fmt: skip
+        parts = [None if world is None else jax.tree.map(lambda a, i=i: a[i : i + batch], world)
+                 for i in range(0, n, batch)]  # fmt: skip
+        emb = np.concatenate([np.asarray(summ(jnp.asarray(acts[i : i + batch]), w))
+                              for i, w in zip(range(0, n, batch), parts, strict=True)])  # fmt: skip
         goal = np.asarray(table.goal)[res["bank_index"]]
         clip = np.asarray(reward.clip_score(jnp.asarray(emb), jnp.asarray(goal), cfg.cotrl.clip_w))
         prog = starts - res["spatial_error_cm"]

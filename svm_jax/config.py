@@ -295,6 +295,9 @@ class CotrlConfig:
     """Local HF T5 checkpoint directory for the text decoder; empty = random init."""
     sum_max_runs: int = 32
     """Symbol slots the summarizer reads (runs after merging; longer inputs truncated)."""
+    sum_world: bool = True
+    """The summarizer also reads one token per object (identity, and where it was and ended
+    up: ``summarizer.World``); False: the paper's symbols only, which cannot name objects."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3
@@ -365,8 +368,15 @@ class TrainConfig:
     phi_steps: int = 150
     phi_groups: int = 64
     """Groups (positives of one spec) per phi batch."""
-    sum_steps: int = 300
+    sum_steps: int = 1500
+    """Summarizer steps (the tiny preset's 5760 pairs, 640 and their ``sum_recolor``
+    copies, about 8 passes at ``sum_batch`` 32)."""
     sum_batch: int = 32
+    sum_recolor: int = 8
+    """Copies of each summarizer pair with the scene's colours permuted (among the seen
+    colours; the geometry, and so ``summarizer.World``'s features, unchanged; the text
+    rewritten for the new colours), so a ``cotrl.sum_world`` summarizer learns to name
+    colours from its object tokens instead of remembering episodes. 0 = none."""
     bc_steps: int = 150
     """Supervised pretraining steps (eq. 6, teacher forcing)."""
     bc_batch: int = 8

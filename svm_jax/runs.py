@@ -68,13 +68,20 @@ def _zeros(shapes):
 
 
 def load_summarizer(run_root: Path, cfg: Config):
-    from svm_jax.checkpoint import PhaseCheckpoints
+    from svm_jax.checkpoint import CheckpointError, PhaseCheckpoints
     from svm_jax.cotrl import summarizer as sm
 
     g, s = stand_in(lambda: sm.build(cfg, nnx.Rngs(0)))  # restored below
     if not (Path(run_root) / "ckpt" / "summarizer" / "latest").exists():
         raise TrainingError(f"{run_root}: no summarizer checkpoint: run the summarizer phase first")
-    state, _ = PhaseCheckpoints(run_root / "ckpt" / "summarizer").restore({"params": s})
+    try:
+        state, _ = PhaseCheckpoints(run_root / "ckpt" / "summarizer").restore({"params": s})
+    except CheckpointError as e:
+        raise TrainingError(
+            f"{run_root}/ckpt/summarizer: its parameters do not fit this summarizer (another "
+            f"config, e.g. cotrl.sum_world={cfg.cotrl.sum_world} against a checkpoint of the "
+            f"other kind; a run from before sum_world read symbols only): {str(e)[:300]}"
+        ) from None
     return g, state["params"]
 
 
@@ -163,7 +170,8 @@ def cotrl_context(
         g, params = load_policy(run_root, cfg, phases=phases)
         sg, sp = load_summarizer(run_root, cfg)
     table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params)
+    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params,
+                               train_step.object_table(env.bank))  # fmt: skip
     if mesh is not None:
         frozen = sharding.place_replicated(frozen, mesh)
     tx = ppo.make_optimizer(cfg.cotrl)

@@ -335,31 +335,70 @@ def phase_text(run: Run) -> dict:
 
 
 def _summarizer_data(cfg: Config, demo_dir: Path, tok: Any):
-    """Full successful demonstrations -> descriptions, plus beam-horizon windows ->
-    motion descriptions (what a CoT-RL candidate of T steps is summarised from)."""
+    """Summarizer pairs from the demonstrations: each full episode (its description when
+    it succeeded, else its motion) and 4 windows of the beam horizon T per episode at
+    random starts (what a CoT-RL candidate is summarised from: its motion, or the
+    description where the window ends a successful episode). With ``cotrl.sum_world``
+    each pair carries its objects and first and last observation (``summarizer.World``),
+    and ``train.sum_recolor`` recoloured copies."""
     from svm_jax.cotrl import summarizer as sm
     from svm_jax.data import demos
     from svm_jax.env.spec import ObjectDesc, spec_from_json
     from svm_jax.text import encode
 
-    runs, texts = sm.demo_pairs(str(demo_dir), cfg.cotrl.quant_deadband)
     data, meta = demos.load(demo_dir)
     rng = np.random.default_rng(cfg.seed)
     n, t_all = data["valid"].shape
-    h = cfg.cotrl.beam_horizon
-    e = rng.integers(0, n, size=4 * n)
     lengths = data["valid"].sum(1).astype(int)
-    s = np.array([rng.integers(0, max(lengths[i] - h, 0) + 1) for i in e])
-    t = np.minimum(s[:, None] + np.arange(h), t_all - 1)
-    specs = [spec_from_json(meta["specs"][i]) for i in e]
-    scenes = [tuple(ObjectDesc(**o) for o in meta["scenes"][i]) for i in e]
-    wruns, wtexts = sm.demo_texts(data["actions"][e[:, None], t], np.ones((len(e), h)),
-                                  np.zeros(len(e)), specs, scenes, cfg.cotrl.quant_deadband)  # fmt: skip
-    m = cfg.cotrl.sum_max_runs
-    pad = lambda a: np.pad(np.asarray(a)[:, :m], ((0, 0), (0, max(m - np.asarray(a).shape[1], 0))))
-    allruns = tuple(np.concatenate([pad(a), pad(b)]) for a, b in zip(runs, wruns, strict=True))
-    ids, mask = encode(tok, texts + wtexts, cfg.cotrl.summary_len)
-    return sm.to_batch(allruns, ids, mask, m)
+    h = np.minimum(cfg.cotrl.beam_horizon, lengths)
+    e = rng.integers(0, n, size=4 * n)
+    ws = rng.integers(0, np.maximum(lengths[e] - h[e], 0) + 1)
+    rows = np.concatenate([np.arange(n), e])
+    start = np.concatenate([np.zeros(n, int), ws])
+    stop = np.concatenate([lengths, ws + h[e]])  # exclusive
+    j = np.arange(t_all)
+    acts = data["actions"][rows[:, None], np.minimum(start[:, None] + j, t_all - 1)]
+    valid = (j[None] < (stop - start)[:, None]).astype(np.float32)
+    success = np.where(stop >= lengths[rows], data["success"][rows], 0.0)
+    last = np.maximum(np.minimum(stop, lengths[rows] - 1), 0)  # the window's last observation
+    specs = [spec_from_json(meta["specs"][i]) for i in rows]
+    scenes = [tuple(ObjectDesc(**o) for o in meta["scenes"][i]) for i in rows]
+    on_table = np.asarray(meta["on_table"])[rows]
+    world = cfg.cotrl.sum_world
+    feats = sm.episode_world(data, rows, start, last, scenes, on_table).feats if world else None
+    copies = [scenes] + [recolor(scenes, rng) for _ in range(cfg.train.sum_recolor if world else 0)]
+    runs, texts, ids = [], [], []
+    for sc in copies:
+        r, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband)
+        runs.append(_fit_runs(r, cfg.cotrl.sum_max_runs))
+        texts += tx
+        if world:
+            ids.append(sm.object_ids(sc, on_table))
+    allruns = tuple(np.concatenate(parts) for parts in zip(*runs, strict=True))
+    w = sm.World(np.concatenate(ids), np.tile(feats, (len(copies), 1, 1))) if world else None
+    ids_t, mask_t = encode(tok, texts, cfg.cotrl.summary_len)
+    return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w)
+
+
+def _fit_runs(runs, m: int) -> tuple[np.ndarray, ...]:
+    """Symbol runs cut / padded to m slots."""
+    pad = lambda a: np.pad(np.asarray(a)[:, :m], ((0, 0), (0, max(m - np.asarray(a).shape[1], 0))))  # noqa: E731
+    return tuple(pad(a) for a in runs)
+
+
+def recolor(scenes: list[tuple], rng: np.random.Generator) -> list[tuple]:
+    """The scenes with their colours permuted: one random bijection of the seen colours
+    per scene, so objects that shared a colour still do (the texts' references keep
+    their structure) and the geometry is untouched."""
+    import dataclasses
+
+    from svm_jax.env.spec import SEEN_COLORS
+
+    out = []
+    for sc in scenes:
+        perm = dict(zip(SEEN_COLORS, rng.permutation(SEEN_COLORS), strict=True))
+        out.append(tuple(dataclasses.replace(o, color=str(perm.get(o.color, o.color))) for o in sc))
+    return out
 
 
 def phase_summarizer(run: Run, text) -> dict:

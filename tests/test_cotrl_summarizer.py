@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -18,6 +20,7 @@ from svm_jax.models.testing import fast_rngs
 from svm_jax.text import encode, train_tokenizer
 
 CFG = Config()
+SYMBOLS_ONLY = dataclasses.replace(CFG, cotrl=dataclasses.replace(CFG.cotrl, sum_world=False))
 TEXT_LEN = 24
 
 
@@ -51,7 +54,7 @@ def test_summarizer_learns_pairs_and_decodes_a_training_description(tok):
     runs, texts = _synthetic_pairs(16, seed=0)
     ids, mask = encode(tok, texts, TEXT_LEN)
     data = sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs)
-    model = sm.build(CFG, fast_rngs(0))
+    model = sm.build(SYMBOLS_ONLY, fast_rngs(0))  # the paper's summarizer: symbols only
     t0 = time.time()
     model, hist = sm.train_summarizer(model, data, steps=60, batch_size=16, lr=5e-3)
     first, last = hist[0]["loss"], np.mean([h["loss"] for h in hist[-5:]])
@@ -105,3 +108,99 @@ def test_demo_pairs_reads_the_demonstration_format(tmp_path):
     runs, texts = sm.demo_pairs(str(tmp_path))
     assert texts == [language.description(spec, scene), "moved down"]
     assert runs[0].shape == (2, 5)
+
+
+class _Obs(NamedTuple):
+    boxes: np.ndarray
+    box_mask: np.ndarray
+    poses: np.ndarray
+    hand_poses: np.ndarray
+
+
+def _seen(pos: np.ndarray, on: np.ndarray) -> _Obs:
+    """Observation fields of objects at pos [N, K, 3] (boxes from x, y; on [N, K])."""
+    boxes = np.concatenate([pos[..., :2], pos[..., :2] + 0.05], -1) * on[..., None]
+    d = pos[:, None, :, :] - pos[:, :, None, :]
+    poses = (
+        np.concatenate([d, np.zeros_like(d[..., :1])], -1)
+        * (on[:, :, None] * on[:, None, :])[..., None]
+    )
+    hand = np.concatenate([pos, np.zeros_like(pos[..., :1])], -1) * on[..., None]
+    return _Obs(boxes.astype(np.float32), on.astype(np.float32), poses.astype(np.float32),
+                hand.astype(np.float32))  # fmt: skip
+
+
+def test_world_features_and_object_ids_follow_the_scene():
+    k = CFG.env.max_objects
+    on = np.zeros((1, k))
+    on[0, :2] = 1  # noqa: E702
+    pos0 = np.zeros((1, k, 3))
+    pos0[0, 1, 0] = 0.1  # noqa: E702
+    pos1 = pos0.copy()
+    pos1[0, 0, 1] = 0.05  # noqa: E702  object 0 moved 5 cm along y
+    f = np.asarray(sm.world_features(_seen(pos0, on), _seen(pos1, on)))
+    assert f.shape == (1, k, sm.world_dim(k))
+    assert np.all(f[0, 2:] == 0)  # absent slots
+    # object 1 relative to object 0 at the end: (0.1, -0.05, 0) m, and its change (0, -0.05, 0)
+    np.testing.assert_allclose(f[0, 0, 12:16], [1.0, -0.5, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(f[0, 0, 8 + 4 * k + 4 : 8 + 4 * k + 8], [0, -0.5, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(f[0, 0, 4:6], [0.0, 0.05], atol=1e-6)  # its box moved
+    scene = (ObjectDesc("red", "cube", "small"), ObjectDesc("pink", "ball", "large"),
+             ObjectDesc("blue", "can"))  # fmt: skip
+    ids = sm.object_ids([scene], np.array([[1, 1, 0]]))
+    assert ids.tolist() == [[[1, 1, 1], [sm.COLORS.index("pink") + 1, sm.SHAPES.index("ball") + 1, 3],
+                             [0, 0, 0]]]  # fmt: skip
+
+
+def test_world_tokens_name_the_object_that_moved(tok):
+    """The same symbols, different objects moved: only the world tokens can tell the texts
+    apart, so the summarizer must read them (a symbols-only one gets at most chance)."""
+    rng = np.random.default_rng(0)
+    n, k = 32, CFG.env.max_objects
+    colors, shapes = ("red", "blue", "green", "yellow"), ("cube", "can", "mug", "bowl")
+    seq = ["move-left"] * 4 + ["pick", "move-up", "move-up"]
+    sym = np.asarray([[q.ID[x] for x in seq]] * n, np.int32)
+    runs = jax.device_get(q.collapse(sym))
+    on = np.zeros((n, k))
+    on[:, :3] = 1  # noqa: E702
+    pos0 = np.zeros((n, k, 3))
+    pos0[:, :3, :2] = rng.uniform(0.0, 0.3, (n, 3, 2))
+    moved = rng.integers(0, 3, n)
+    pos1 = pos0.copy()
+    pos1[np.arange(n), moved, 2] += 0.1  # the one lifted
+    scenes, texts = [], []
+    for i in range(n):
+        objs = [ObjectDesc(str(rng.choice(colors)), str(rng.choice(shapes))) for _ in range(3)]
+        scenes.append(tuple(objs))
+        o = objs[moved[i]]
+        texts.append(language.describe_motion(seq, obj=f"the {o.color} {o.shape}"))
+    world = sm.World(sm.object_ids(scenes, on),
+                     np.asarray(sm.world_features(_seen(pos0, on), _seen(pos1, on))))  # fmt: skip
+    ids, mask = encode(tok, texts, TEXT_LEN)
+    data = sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world)
+    model, hist = sm.train_summarizer(sm.build(CFG, fast_rngs(0)), data, steps=150,
+                                      batch_size=16, lr=5e-3)  # fmt: skip
+    g, p = nnx.split(model)
+    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
+        g, p, data.symbols, data.lengths, data.mask, TEXT_LEN, data.world
+    )
+    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
+    want = tok.batch_decode(ids, skip_special_tokens=True)
+    exact = sum(d == t for d, t in zip(decoded, want, strict=True))
+    distinct = len(set(want))
+    print(f"world summarizer: {exact}/{n} exact over {distinct} distinct texts, loss "
+          f"{hist[0]['loss']:.2f} -> {hist[-1]['loss']:.3f}")  # fmt: skip
+    assert distinct >= 8 and exact >= 0.75 * n
+    with pytest.raises(ValueError, match="sum_world"):
+        sm.summarize(g, p, data.symbols, data.lengths, data.mask, TEXT_LEN)
+
+
+def test_a_symbols_only_checkpoint_is_refused_by_a_world_summarizer(tmp_path):
+    from svm_jax.checkpoint import PhaseCheckpoints
+    from svm_jax.runs import TrainingError, load_summarizer
+
+    model = sm.build(SYMBOLS_ONLY, fast_rngs(0))
+    PhaseCheckpoints(tmp_path / "ckpt" / "summarizer").save(1, {"params": nnx.state(model)}, {})
+    load_summarizer(tmp_path, SYMBOLS_ONLY)  # its own config restores
+    with pytest.raises(TrainingError, match="sum_world=True"):
+        load_summarizer(tmp_path, CFG)

@@ -385,3 +385,43 @@ def test_the_default_encoder_without_its_package_stops_before_anything_is_writte
     assert not (tmp_path / "r").exists()
     cfg = config_lib.apply_overrides(config_lib.get_preset("tiny"), ["text.encoder=t5"])
     assert cfg.text.instruction_width == cfg.text.d_model
+
+
+def test_summarizer_pairs_carry_recoloured_copies_of_each_world(expert_demo_dir, tmp_path):
+    """train.sum_recolor copies: the same geometry and shapes, the colours permuted in the
+    object tokens and, word for word, in the target texts."""
+    import dataclasses
+
+    from svm_jax.cotrl import summarizer as sm
+    from svm_jax.env import language
+    from svm_jax.text import train_tokenizer
+
+    cfg = config_lib.get_preset("tiny")
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sum_recolor=2))
+    tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
+    data = train._summarizer_data(cfg, expert_demo_dir, tok)
+    m = data.symbols.shape[0] // 3  # the pairs of one copy: 4 episodes and 16 windows
+    assert m == 4 + 16 and data.world.ids.shape == (3 * m, cfg.env.max_objects, 3)
+    ids = np.asarray(data.world.ids).reshape(3, m, -1, 3)
+    feats = np.asarray(data.world.feats).reshape(3, m, *data.world.feats.shape[1:])
+    np.testing.assert_array_equal(feats[1], feats[0])
+    np.testing.assert_array_equal(
+        ids[1:, ..., 1:], np.broadcast_to(ids[0, ..., 1:], ids[1:, ..., 1:].shape)
+    )
+    assert (ids[1, ..., 0] != ids[0, ..., 0]).any()
+    texts = np.asarray(tok.batch_decode(np.asarray(data.targets), skip_special_tokens=True))
+    texts = texts.reshape(3, m)
+    for c in (1, 2):
+        for i in range(m):
+            on = ids[0, i, :, 0] > 0
+            perm = {
+                sm.COLORS[a - 1]: sm.COLORS[b - 1]
+                for a, b in zip(ids[0, i, on, 0], ids[c, i, on, 0], strict=True)
+            }
+            want = re.sub(
+                r"\b(" + "|".join(perm) + r")\b", lambda w, p=perm: p[w.group(0)], texts[0, i]
+            )
+            assert texts[c, i] == want
+    np.testing.assert_array_equal(
+        np.asarray(data.symbols).reshape(3, m, -1)[2], np.asarray(data.symbols)[:m]
+    )

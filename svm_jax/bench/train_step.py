@@ -109,7 +109,9 @@ def main(argv: list[str]) -> None:
         env.bank.instructions,
         cfg.text.max_len,
     )
-    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, fp)
+    frozen = train_step.Frozen(
+        table.tokens, table.mask, table.goal, sp, fp, train_step.object_table(env.bank)
+    )
     tx = ppo.make_optimizer(c)
     step = train_step.make_train_step(cfg, env, pg, sg, fg, tx, mesh=mesh)
     ts = sharding.place_params(train_step.init_train_state(pp, tx), mesh)

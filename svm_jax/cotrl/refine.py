@@ -32,15 +32,39 @@ def summary_embedding(
     phi_params: nnx.State,
     actions: jax.Array,
     cfg: Config,
+    world: summarizer.World | None = None,
 ) -> jax.Array:
-    """Candidates' actions [N, T, 7] -> phi(S) [N, d_proj] of their greedy summaries, of
-    what the controller executes (``tabletop.executed``: no roll or pitch when upright)."""
+    """Candidates' actions [N, T, 7] (and their ``summarizer.World`` [N, ...], which a
+    ``cotrl.sum_world`` summarizer reads) -> phi(S) [N, d_proj] of their greedy
+    summaries, of what the controller executes (``tabletop.executed``: no roll or pitch
+    when upright)."""
     c = cfg.cotrl
     acts = tabletop.executed(actions, cfg.env.upright)
     symbols, lengths, mask = q.quantize_runs(acts, None, c.quant_deadband)
-    toks = summarizer.summarize(sum_graphdef, sum_params, symbols, lengths, mask, c.summary_len)
+    toks = summarizer.summarize(
+        sum_graphdef, sum_params, symbols, lengths, mask, c.summary_len, world
+    )
     ids, smask = reward.ensure_eos(*summarizer.summary_mask(toks))
     return reward.embed(phi_graphdef, phi_params, ids, smask)
+
+
+def candidate_world(cfg: Config, objects: Any, index: jax.Array, start: Any, end: Any):
+    """The ``summarizer.World`` of candidates that started from observation ``start``
+    (leaves [*B, ...]) and ended at ``end`` ([*B, K, ...]) in episodes of bank ``index``
+    [*B], flattened to [prod(B) K, ...]; ``objects``: the bank's ``train_step.object_table``
+    (``Frozen.objects``). None when the summarizer reads symbols only."""
+    if not cfg.cotrl.sum_world:
+        return None
+    if objects is None:
+        raise ValueError("cotrl.sum_world: no object table (Frozen.objects is None; "
+                         "build it with train_step.object_table(bank))")  # fmt: skip
+    k = end.boxes.shape[len(index.shape)]
+    ids = jnp.broadcast_to(objects[index][..., None, :, :],
+                           (*index.shape, k, *objects.shape[1:]))  # fmt: skip
+    start = jax.tree.map(lambda a: jnp.expand_dims(a, len(index.shape)), start)
+    feats = summarizer.world_features(start, end)
+    flat = lambda a: a.reshape(-1, *a.shape[len(index.shape) + 1 :])  # noqa: E731
+    return summarizer.World(flat(ids), flat(feats))
 
 
 class Choice(NamedTuple):
@@ -74,8 +98,9 @@ def make_best_of_k(
             gates, width=c.beam_width, horizon=c.beam_horizon, samples=c.beam_samples,
             carry=carry, prev_action=prev_action, min_log_std=c.min_log_std,
         )  # fmt: skip
+        world = candidate_world(cfg, frozen.objects, i, state.obs, out.world.obs)
         emb = summary_embedding(sum_graphdef, frozen.sum_params, phi_graphdef, frozen.phi_params,
-                                out.actions, cfg)  # fmt: skip
+                                out.actions, cfg, world)  # fmt: skip
         scores = reward.clip_score(emb, frozen.goal_emb[i][None], c.clip_w)
         best = jnp.argmax(scores)
         return Choice(jnp.clip(out.actions[best], -1.0, 1.0), scores, best)

@@ -11,6 +11,18 @@ position. Its states are projected to the width of a T5 decoder
 ``cfg.cotrl.sum_t5_dir`` names a local checkpoint) that cross-attends to them.
 The T5 encoder stack is not built for a random init (symbols have their own).
 
+World tokens (``cotrl.sum_world``, on by default). Symbols alone cannot say which
+object moved or where it ended, and the reward compares the summary with an
+instruction that names both: on the tiny run's demonstrations an actions-only
+summarizer wrote "pushed the black cube toward the black cube" for "push the
+yellow cube toward the red cube" (CLIPScore 0.63 of 2.5 on successes, 0.50 on
+failures; the target descriptions score 2.47). So the encoder also reads one token
+per object on the table: its colour, shape and size (``object_ids``, from the
+episode's scene, as the instruction names it) plus ``world_features`` of the
+trajectory's first and last observation (its image box, its pose relative to every
+other object and to the hand, and how those changed). The decoder cross-attends to
+runs and objects together.
+
 Training (eq. 9) is teacher-forced cross-entropy on (demonstration symbols,
 description) pairs; ``demo_pairs`` builds them from a demonstration directory:
 ``language.description(spec, scene)`` for successful episodes,
@@ -32,6 +44,7 @@ from flax import nnx
 
 from svm_jax.config import Config, TextConfig
 from svm_jax.cotrl import quantize as q
+from svm_jax.env.spec import SEEN_COLORS, SEEN_SHAPES, SIZES, UNSEEN_COLORS, UNSEEN_SHAPES
 from svm_jax.text.api import build_seq2seq
 from svm_jax.text.layers import attention, key_mask
 from svm_jax.text.t5 import greedy_decode
@@ -40,14 +53,82 @@ LENGTH_BUCKETS = (0, 1, 3, 8)
 """Run length n -> bucket = #{b in LENGTH_BUCKETS[1:] : n >= b} (0 = padding)."""
 
 
+class World(NamedTuple):
+    """What the summarizer reads of the world beside the symbols: ids [N, K, 3] int32
+    (``object_ids``: colour, shape, size; 0 where no object) and feats [N, K, F]
+    (``world_features`` of the trajectory's first and last observation)."""
+
+    ids: jax.Array
+    feats: jax.Array
+
+
 class SummaryBatch(NamedTuple):
-    """Paired data: symbols, lengths, mask [N, S] (runs); targets, target_mask [N, L] (tokens)."""
+    """Paired data: symbols, lengths, mask [N, S] (runs); targets, target_mask [N, L]
+    (tokens); world: the trajectories' ``World`` (None without ``cotrl.sum_world``)."""
 
     symbols: jax.Array
     lengths: jax.Array
     mask: jax.Array
     targets: jax.Array
     target_mask: jax.Array
+    world: World | None = None
+
+
+COLORS = SEEN_COLORS + UNSEEN_COLORS
+SHAPES = SEEN_SHAPES + UNSEEN_SHAPES
+WORLD_SCALE = 10.0
+"""Metres -> feature units in ``world_features`` (objects lie within ~0.4 m)."""
+MOVED = 0.01
+"""Least shift of a box's centre (image widths) for ``world_features`` to name a mover."""
+
+
+def world_dim(k: int) -> int:
+    """F of ``world_features`` for K object slots."""
+    return 16 + 8 * k
+
+
+def object_ids(scenes: Sequence[Sequence[Any]], on_table: np.ndarray) -> np.ndarray:
+    """Host side: int32 [N, K, 3] (colour, shape, size; 1-based indices into ``COLORS``,
+    ``SHAPES``, ``SIZES``) of each catalogue slot's ``ObjectDesc``; 0 where the slot is
+    not on the table (on_table [N, K])."""
+    on = np.asarray(on_table, bool)
+    out = np.zeros((*on.shape, 3), np.int32)
+    for i, sc in enumerate(scenes):
+        for k, o in enumerate(sc):
+            if on[i, k]:
+                out[i, k] = (COLORS.index(o.color) + 1, SHAPES.index(o.shape) + 1,
+                             SIZES.index(o.size) + 1)  # fmt: skip
+    return out
+
+
+def world_features(start: Any, end: Any) -> jax.Array:
+    """[..., K, F]: per object slot, from two observations with ``boxes`` [..., K, 4],
+    ``box_mask`` [..., K], ``poses`` [..., K, K, 4] and ``hand_poses`` [..., K, 4]
+    (``tabletop.Obs`` fields): its box at the end and the box's change, its pose
+    relative to every other object at the end and that pose's change, its pose relative
+    to the hand at the end (metres x ``WORLD_SCALE``), and the trajectory's roles read
+    off that geometry: how far its box's centre moved, whether it moved most (the
+    "mover", when any moved by ``MOVED``), whether it ends nearest the mover, and its
+    distance to the mover at the end. Zero where the object is not seen at the end. ``start``'s
+    leading axes broadcast against ``end``'s (one start, K candidate ends)."""
+    k = end.boxes.shape[-2]
+    mask = end.box_mask
+    rows = lambda o: o.poses.reshape(*o.poses.shape[:-3], k, 4 * k)  # noqa: E731
+    poses_e, poses_s = WORLD_SCALE * rows(end), WORLD_SCALE * rows(start)
+    centre = lambda b: 0.5 * (b[..., :2] + b[..., 2:])  # noqa: E731
+    shift = jnp.linalg.norm(centre(end.boxes) - centre(start.boxes), axis=-1) * mask
+    moved = jnp.max(shift, -1, keepdims=True) > MOVED
+    mover = jax.nn.one_hot(jnp.argmax(shift, -1), k, dtype=shift.dtype) * moved
+    # poses[m, j, :3]: object j relative to object m; the mover's row gives every distance
+    rel = jnp.einsum("...m,...mjd->...jd", mover, end.poses[..., :3])
+    dist = WORLD_SCALE * jnp.linalg.norm(rel, axis=-1)
+    far = jnp.where((mask > 0) & (mover == 0), dist, jnp.inf)
+    nearest = jax.nn.one_hot(jnp.argmin(far, -1), k, dtype=shift.dtype)
+    nearest = nearest * jnp.isfinite(jnp.min(far, -1, keepdims=True))
+    roles = jnp.stack([10.0 * shift, mover, nearest, dist], -1)
+    f = jnp.concatenate([end.boxes, end.boxes - start.boxes, poses_e, poses_e - poses_s,
+                         WORLD_SCALE * end.hand_poses, roles], -1)  # fmt: skip
+    return f * mask[..., None]
 
 
 def text_config(cfg: Config) -> TextConfig:
@@ -104,9 +185,11 @@ class SymbolEncoder(nnx.Module):
         mlp_ratio: int,
         max_runs: int,
         d_out: int,
+        world_objects: int = 0,
         *,
         rngs: nnx.Rngs,
     ):
+        """world_objects: K object tokens read beside the runs (0 = symbols only)."""
         init = nnx.initializers.normal(0.02)
         self.symbol = nnx.Embed(q.VOCAB_SIZE, d, embedding_init=init, rngs=rngs)
         self.length = nnx.Embed(len(LENGTH_BUCKETS), d, embedding_init=init, rngs=rngs)
@@ -115,16 +198,44 @@ class SymbolEncoder(nnx.Module):
         self.ln = nnx.LayerNorm(d, rngs=rngs)
         self.proj = nnx.Linear(d, d_out, rngs=rngs)
         self.max_runs = max_runs
+        unit = nnx.initializers.normal(1.0)  # the scale of the normalized features
+        self.world = (
+            nnx.Dict(
+                color=nnx.Embed(len(COLORS) + 1, d, embedding_init=unit, rngs=rngs),
+                shape=nnx.Embed(len(SHAPES) + 1, d, embedding_init=unit, rngs=rngs),
+                size=nnx.Embed(len(SIZES) + 1, d, embedding_init=unit, rngs=rngs),
+                feats=nnx.Linear(world_dim(world_objects), d, rngs=rngs),
+                feats_ln=nnx.LayerNorm(d, rngs=rngs),
+                slot=nnx.Embed(world_objects, d, embedding_init=init, rngs=rngs),
+            )
+            if world_objects
+            else None
+        )
 
-    def __call__(self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array) -> jax.Array:
-        """symbols, lengths, mask: [N, S] with S <= max_runs -> [N, S, d_out]."""
+    def __call__(
+        self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array, world: World | None = None
+    ) -> tuple[jax.Array, jax.Array]:
+        """symbols, lengths, mask: [N, S] with S <= max_runs -> (states [N, S (+ K), d_out],
+        their mask): the runs, then one token per object when the encoder reads the world."""
         s = symbols.shape[1]
         x = self.symbol(symbols) + self.length(length_bucket(lengths))
         x = x + self.position(jnp.arange(s))[None]
+        if self.world is not None:
+            if world is None:
+                raise ValueError("this summarizer reads the world (cotrl.sum_world): pass World")
+            w, ids = self.world, world.ids
+            o = w["color"](ids[..., 0]) + w["shape"](ids[..., 1]) + w["size"](ids[..., 2])
+            o = (
+                o
+                + w["feats_ln"](w["feats"](world.feats))
+                + w["slot"](jnp.arange(ids.shape[1]))[None]
+            )
+            x = jnp.concatenate([x, o], axis=1)
+            mask = jnp.concatenate([mask, (ids[..., 0] > 0).astype(mask.dtype)], axis=1)
         att = key_mask(mask)
         for block in self.blocks:
             x = block(x, att)
-        return self.proj(self.ln(x))
+        return self.proj(self.ln(x)), mask
 
 
 class Summarizer(nnx.Module):
@@ -141,22 +252,30 @@ class Summarizer(nnx.Module):
             c.sum_mlp_ratio,
             c.sum_max_runs,
             d_out,
+            cfg.env.max_objects if c.sum_world else 0,
             rngs=rngs,
         )
 
     def encode(
-        self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array
+        self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array, world: World | None = None
     ) -> tuple[jax.Array, jax.Array]:
-        """Runs [N, S] (truncated to max_runs) -> (states [N, S', d_t5], mask [N, S'])."""
+        """Runs [N, S] (truncated to max_runs) and the World -> (states [N, S', d_t5],
+        mask [N, S'])."""
         m = self.encoder.max_runs
         symbols, lengths, mask = symbols[:, :m], lengths[:, :m], mask[:, :m]
-        return self.encoder(symbols, lengths, mask), mask
+        return self.encoder(symbols, lengths, mask, world)
 
     def __call__(
-        self, symbols, lengths, mask, dec_ids: jax.Array, dec_mask: jax.Array | None = None
+        self,
+        symbols,
+        lengths,
+        mask,
+        dec_ids: jax.Array,
+        dec_mask: jax.Array | None = None,
+        world: World | None = None,
     ) -> jax.Array:
         """Teacher-forced logits [N, L, vocab] for decoder inputs dec_ids [N, L]."""
-        enc, enc_mask = self.encode(symbols, lengths, mask)
+        enc, enc_mask = self.encode(symbols, lengths, mask, world)
         return self.t5.decode(dec_ids, enc, enc_mask, dec_mask)
 
 
@@ -177,7 +296,7 @@ def loss_fn(model: Summarizer, batch: SummaryBatch) -> tuple[jax.Array, dict[str
     ``token_accuracy`` (teacher-forced argmax).
     """
     dec_in = shift_right(batch.targets, model.t5.config.decoder_start_token_id)
-    logits = model(batch.symbols, batch.lengths, batch.mask, dec_in)
+    logits = model(batch.symbols, batch.lengths, batch.mask, dec_in, world=batch.world)
     nll = optax.softmax_cross_entropy_with_integer_labels(logits, batch.targets)
     w = batch.target_mask.astype(jnp.float32)
     loss = jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0)
@@ -249,10 +368,12 @@ def summarize(
     lengths: jax.Array,
     mask: jax.Array,
     max_new_tokens: int,
+    world: World | None = None,
 ) -> jax.Array:
-    """Greedy S_k (eq. 8): runs [N, S] -> int32 tokens [N, max_new_tokens + 1] (start token first)."""
+    """Greedy S_k (eq. 8): runs [N, S] (and the World) -> int32 tokens
+    [N, max_new_tokens + 1] (start token first)."""
     model = nnx.merge(graphdef, params)
-    enc, enc_mask = model.encode(symbols, lengths, mask)
+    enc, enc_mask = model.encode(symbols, lengths, mask, world)
     return greedy_decode(model.t5, enc, enc_mask, max_new_tokens)
 
 
@@ -271,6 +392,7 @@ def to_batch(
     targets: np.ndarray,
     target_mask: np.ndarray,
     max_runs: int,
+    world: World | None = None,
 ) -> SummaryBatch:
     """Host arrays -> a SummaryBatch with runs cut / padded to max_runs slots."""
 
@@ -279,7 +401,11 @@ def to_batch(
         return np.pad(a, ((0, 0), (0, max_runs - a.shape[1])))
 
     s, n, m = (fit(a).astype(np.int32) for a in runs)
-    return SummaryBatch(s, n, m, np.asarray(targets, np.int32), np.asarray(target_mask, np.int32))
+    if world is not None:
+        world = World(np.asarray(world.ids, np.int32), np.asarray(world.feats, np.float32))
+    return SummaryBatch(
+        s, n, m, np.asarray(targets, np.int32), np.asarray(target_mask, np.int32), world
+    )
 
 
 def demo_texts(
@@ -309,6 +435,42 @@ def demo_texts(
         obj = language.refer(first.objects[0], scene)
         texts.append(language.describe_motion(q.expand(*(r[i] for r in runs)), obj=obj))
     return runs, texts
+
+
+class _Seen(NamedTuple):
+    """The observation fields ``world_features`` reads."""
+
+    boxes: np.ndarray
+    box_mask: np.ndarray
+    poses: np.ndarray
+    hand_poses: np.ndarray
+
+
+def episode_world(
+    data: dict[str, np.ndarray],
+    rows: np.ndarray,
+    start: np.ndarray,
+    end: np.ndarray,
+    scenes: Sequence[Sequence[Any]],
+    on_table: np.ndarray,
+) -> World:
+    """Host side: the ``World`` of recorded windows: episodes ``rows`` [M] of arrays in the
+    ``svm_jax.data.demos`` format (per-step ``boxes``, ``box_mask``, ``poses``,
+    ``hand_poses``), observed at steps ``start`` and ``end`` [M] (a window's first
+    observation and its last); ``scenes`` [M] and ``on_table`` [M, K] are those episodes'."""
+    ids = object_ids(scenes, on_table)
+    at = lambda t: _Seen(*(data[f][rows, t] for f in _Seen._fields))  # noqa: E731
+    return World(ids, np.asarray(world_features(at(start), at(end)), np.float32))
+
+
+def demo_world(
+    data: dict[str, np.ndarray], meta: dict, rows: np.ndarray, start: np.ndarray, end: np.ndarray
+) -> World:
+    """``episode_world`` of a loaded demonstration set (``svm_jax.data.demos.load``)."""
+    from svm_jax.env.spec import ObjectDesc
+
+    scenes = [tuple(ObjectDesc(**o) for o in meta["scenes"][i]) for i in rows]
+    return episode_world(data, rows, start, end, scenes, np.asarray(meta["on_table"])[rows])
 
 
 def demo_pairs(path: str, deadband: float = 0.1) -> tuple[tuple[np.ndarray, ...], list[str]]:

@@ -45,13 +45,23 @@ class TrainState(NamedTuple):
 
 
 class Frozen(NamedTuple):
-    """Frozen inputs: text tables [N_bank, ...] and the summarizer / phi parameters."""
+    """Frozen inputs: text tables [N_bank, ...], the summarizer / phi parameters and, for
+    a ``cotrl.sum_world`` summarizer, each bank entry's objects [N_bank, K, 3]
+    (``object_table``)."""
 
     text_tokens: jax.Array
     text_mask: jax.Array
     goal_emb: jax.Array
     sum_params: nnx.State
     phi_params: nnx.State
+    objects: jax.Array | None = None
+
+
+def object_table(bank: Any) -> jax.Array:
+    """int32 [N_bank, K, 3]: ``summarizer.object_ids`` of a task bank's scenes."""
+    from svm_jax.cotrl.summarizer import object_ids
+
+    return jnp.asarray(object_ids(bank.scenes, bank.on_table))
 
 
 def frozen_tables(
@@ -230,11 +240,13 @@ def _gated_fns(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh=N
         )  # fmt: skip
         return jax.vmap(one)(jax.random.split(key, b), states, tt, tm, carry, prev)
 
-    def score(frozen, out, goal):
-        """Rewards [B, K] and their raw terms."""
+    def score(frozen, out, goal, states):
+        """Rewards [B, K] and their raw terms (candidates of B worlds ``states``)."""
         actions = out.actions.reshape(b * k, t, -1)
+        idx = states.info["ep"].index
+        world = refine.candidate_world(cfg, frozen.objects, idx, states.obs, out.world.obs)
         emb = refine.summary_embedding(
-            sum_graphdef, frozen.sum_params, phi_graphdef, frozen.phi_params, actions, cfg
+            sum_graphdef, frozen.sum_params, phi_graphdef, frozen.phi_params, actions, cfg, world
         ).reshape(b, k, -1)
         m = out.world.metrics
         return reward.reward(emb, goal[:, None], m["success"], m["spatial_error_cm"] / 100.0, c)
@@ -273,7 +285,7 @@ def _gated_fns(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh=N
         states, carry, prev = prefix(params, states, tt, tm, gates)
         out = jax.lax.stop_gradient(propose(params, k_beam, states, tt, tm, carry, prev, gates))
         out = sharding.constrain_batch(out, mesh)
-        r, r_metrics = score(frozen, out, goal)
+        r, r_metrics = score(frozen, out, goal, states)
         return out, r, r_metrics, (tt, tm, carry, prev, gates), states
 
     def score_step(params, frozen: Frozen, key: jax.Array, gates: Gates) -> dict[str, jax.Array]:
