@@ -206,6 +206,9 @@ def main() -> None:
              "it ended (cm); intervals: 95 % percentile bootstrap over worlds (a world's "
              "candidates together) or episodes; '-' where a row has one outcome or constant "
              "scores",
+             f"- its summarizer: {'symbols and one token per object (cotrl.sum_world)' if c.sum_world else 'symbols only'}, "
+             f"{cfg.train.sum_steps} steps"
+             + (f", {cfg.train.sum_recolor} recoloured copies of each pair" if c.sum_world else ""),
              f"- its training: {trained_as(cfg)}"
              + (f"; overrides: {' '.join(args.set)}" if args.set else "")]  # fmt: skip
     title = "CoT-RL's reward against task progress"
