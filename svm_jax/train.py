@@ -367,23 +367,16 @@ def _summarizer_data(cfg: Config, demo_dir: Path, tok: Any):
     world = cfg.cotrl.sum_world
     feats = sm.episode_world(data, rows, start, last, scenes, on_table).feats if world else None
     copies = [scenes] + [recolor(scenes, rng) for _ in range(cfg.train.sum_recolor if world else 0)]
-    runs, texts, ids = [], [], []
-    for sc in copies:
-        r, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband)
-        runs.append(_fit_runs(r, cfg.cotrl.sum_max_runs))
+    runs, texts, ids = None, [], []
+    for sc in copies:  # the copies share the actions: quantized once
+        runs, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband, runs)
         texts += tx
         if world:
             ids.append(sm.object_ids(sc, on_table))
-    allruns = tuple(np.concatenate(parts) for parts in zip(*runs, strict=True))
+    allruns = tuple(np.tile(np.asarray(a), (len(copies), 1)) for a in runs)
     w = sm.World(np.concatenate(ids), np.tile(feats, (len(copies), 1, 1))) if world else None
     ids_t, mask_t = encode(tok, texts, cfg.cotrl.summary_len)
     return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w)
-
-
-def _fit_runs(runs, m: int) -> tuple[np.ndarray, ...]:
-    """Symbol runs cut / padded to m slots."""
-    pad = lambda a: np.pad(np.asarray(a)[:, :m], ((0, 0), (0, max(m - np.asarray(a).shape[1], 0))))  # noqa: E731
-    return tuple(pad(a) for a in runs)
 
 
 def recolor(scenes: list[tuple], rng: np.random.Generator) -> list[tuple]:

@@ -415,17 +415,21 @@ def demo_texts(
     specs: Sequence[Any],
     scenes: Sequence[Any],
     deadband: float = 0.1,
+    runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], list[str]]:
     """Runs of each demonstration and its target text.
 
     actions [N, T, 7], valid [N, T], success [N]; specs / scenes: N ``TaskSpec`` /
     ``ChainSpec`` and scene tuples. Success -> ``description(spec, scene)``; else
-    ``describe_motion`` of the per-step primitives, naming the moved object.
+    ``describe_motion`` of the per-step primitives, naming the moved object. ``runs``:
+    these actions' runs from an earlier call (the same actions in other scenes), not
+    quantized again.
     """
     from svm_jax.env import language
     from svm_jax.env.spec import ChainSpec
 
-    runs = jax.device_get(q.quantize_runs(jnp.asarray(actions), jnp.asarray(valid), deadband))
+    if runs is None:
+        runs = jax.device_get(q.quantize_runs(jnp.asarray(actions), jnp.asarray(valid), deadband))
     texts = []
     for i, (spec, scene) in enumerate(zip(specs, scenes, strict=True)):
         if success[i] > 0:
@@ -461,16 +465,6 @@ def episode_world(
     ids = object_ids(scenes, on_table)
     at = lambda t: _Seen(*(data[f][rows, t] for f in _Seen._fields))  # noqa: E731
     return World(ids, np.asarray(world_features(at(start), at(end)), np.float32))
-
-
-def demo_world(
-    data: dict[str, np.ndarray], meta: dict, rows: np.ndarray, start: np.ndarray, end: np.ndarray
-) -> World:
-    """``episode_world`` of a loaded demonstration set (``svm_jax.data.demos.load``)."""
-    from svm_jax.env.spec import ObjectDesc
-
-    scenes = [tuple(ObjectDesc(**o) for o in meta["scenes"][i]) for i in rows]
-    return episode_world(data, rows, start, end, scenes, np.asarray(meta["on_table"])[rows])
 
 
 def demo_pairs(path: str, deadband: float = 0.1) -> tuple[tuple[np.ndarray, ...], list[str]]:
