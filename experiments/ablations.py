@@ -144,8 +144,7 @@ class CoTRL:
         self.env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="train")
         self.sum_graphdef, sum_params = load_summarizer(run_dir, cfg)
         t = instruction_table(text, self.env.bank.instructions, cfg.text.max_len)
-        self.frozen = train_step.Frozen(t.tokens, t.mask, t.goal, sum_params, text.phi_params,
-                                       train_step.object_table(self.env.bank))  # fmt: skip
+        self.frozen = train_step.make_frozen(t, self.env.bank, sum_params, text.phi_params)
 
     def __call__(self, cfg, graphdef, params, gates: Gates, seeds: int) -> tuple:
         """(params [M, ...], clip_score [M, steps], seconds, compiles). Model m of seed s

@@ -86,8 +86,7 @@ def main(argv: list[str] | None = None) -> None:
     sg, sp = runs.load_summarizer(run, cfg)
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    frozen = train_step.Frozen(table.tokens, table.mask, table.goal, sp, text.phi_params,
-                               train_step.object_table(env.bank))  # fmt: skip
+    frozen = train_step.make_frozen(table, env.bank, sp, text.phi_params)
 
     t0 = time.time()
     alone = phase_success.roll(env, cfg, g, agent.policy_actor(g, params, table)[1], episodes)

@@ -109,9 +109,7 @@ def main(argv: list[str]) -> None:
         env.bank.instructions,
         cfg.text.max_len,
     )
-    frozen = train_step.Frozen(
-        table.tokens, table.mask, table.goal, sp, fp, train_step.object_table(env.bank)
-    )
+    frozen = train_step.make_frozen(table, env.bank, sp, fp)
     tx = ppo.make_optimizer(c)
     step = train_step.make_train_step(cfg, env, pg, sg, fg, tx, mesh=mesh)
     ts = sharding.place_params(train_step.init_train_state(pp, tx), mesh)

@@ -64,6 +64,13 @@ def object_table(bank: Any) -> jax.Array:
     return jnp.asarray(object_ids(bank.scenes, bank.on_table))
 
 
+def make_frozen(table: Any, bank: Any, sum_params: nnx.State, phi_params: nnx.State) -> Frozen:
+    """The Frozen inputs of a task bank: ``table`` its instruction tables (tokens, mask,
+    goal: ``agent.Instructions`` or ``frozen_tables``' tuple), its ``object_table``."""
+    tokens, mask, goal = table
+    return Frozen(tokens, mask, goal, sum_params, phi_params, object_table(bank))
+
+
 def frozen_tables(
     text_graphdef: nnx.GraphDef,
     text_params: nnx.State,
