@@ -33,6 +33,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -126,8 +127,13 @@ def candidates(cfg, run: Path, text, g, params, keys: int) -> list[np.ndarray]:
     return out
 
 
-def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarray]]:
-    """{actor: one (CLIPScore, progress, success) row [1, 3] per episode}."""
+ACTORS = (("expert", 1.0, False), ("random", 0.0, True), ("policy", 0.0, False))
+
+
+def rollouts(cfg, text, g, params, n: int) -> tuple[Any, dict[str, dict], np.ndarray]:
+    """The seen split's eval env, {actor: ``demos.generate``'s arrays of its ``n``
+    episodes, with their observations} for the expert, random actions and the policy
+    (the same episodes each), and the spatial error each episode starts from [n]."""
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
     learner = agent.policy_actor(g, params, table)[1]
@@ -140,32 +146,57 @@ def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarr
         jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i), batch
     )  # noqa: E731
     starts = np.concatenate([np.asarray(start(chunk_keys(i))) for i in range(-(-n // batch))])[:n]
-    sg, sp = runs.load_summarizer(run, cfg)
-    summ = jax.jit(
-        lambda a, w: refine.summary_embedding(sg, sp, text.phi_graphdef, text.phi_params, a, cfg, w)
-    )
-    bank = env.bank
-    rows = {}
-    for name, beta, rand in (("expert", 1.0, False), ("random", 0.0, True), ("policy", 0.0, False)):
+    out = {}
+    for name, beta, rand in ACTORS:
         c0 = rollout.mixture_carry(beta, learner, expert_lib.init(), random=rand)
-        res = demos.generate(env, n, batch, cfg.seed, cfg.env.episode_steps, progress=False,
-                             actor=(agent.mixed_actor(env, g), c0), keep_obs=cfg.cotrl.sum_world)  # fmt: skip
-        acts = res["executed"] * res["valid"][..., None]  # nothing after the episode ended
+        out[name] = demos.generate(env, n, batch, cfg.seed, cfg.env.episode_steps,
+                                   progress=False, actor=(agent.mixed_actor(env, g), c0),
+                                   keep_obs=True)  # fmt: skip
+        print(name, report.fmt_rate(out[name]["success"]), flush=True)
+    return env, out, starts
+
+
+def whole_world(res: dict, scenes: list, on_table: np.ndarray) -> sm.World:
+    """The ``summarizer.World`` of whole episodes (``demos.generate``'s arrays ``res``,
+    with observations; their scenes and on_table [n, K]): their first observation and
+    their last."""
+    n = len(res["success"])
+    last = np.maximum(res["valid"].sum(1).astype(int) - 1, 0)
+    return sm.episode_world(res, np.arange(n), np.zeros(n, int), last, scenes, on_table)
+
+
+def episode_summaries(cfg, res: dict, world, sg, sp, batch: int) -> tuple[np.ndarray, ...]:
+    """Summaries of whole episodes as a candidate's are made: their executed actions up
+    to the episode's end and, for a ``cotrl.sum_world`` summarizer, their ``world``
+    (``whole_world``; None otherwise) -> ids, mask [n, L]."""
+    n = len(res["success"])
+    acts, valid = res["executed"], res["valid"]
+    f = jax.jit(lambda a, w, v: refine.summary_tokens(sg, sp, a, cfg, w, v))
+    cut = lambda a, i: jnp.asarray(a[i : i + batch])  # noqa: E731
+    parts = [jax.device_get(f(cut(acts, i), None if world is None else
+                              jax.tree.map(lambda a, i=i: cut(a, i), world), cut(valid, i)))
+             for i in range(0, n, batch)]  # fmt: skip
+    return tuple(np.concatenate([p[j] for p in parts]) for j in range(2))
+
+
+def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarray]]:
+    """{actor: one (CLIPScore, progress, success) row [1, 3] per episode}."""
+    env, res_by, starts = rollouts(cfg, text, g, params, n)
+    table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
+    sg, sp = runs.load_summarizer(run, cfg)
+    embed = jax.jit(lambda i, m: reward.embed(text.phi_graphdef, text.phi_params, i, m))
+    rows = {}
+    for name, res in res_by.items():
+        bi = res["bank_index"]
         world = None
-        if cfg.cotrl.sum_world:  # the episode's first observation and its last
-            last = np.maximum(res["valid"].sum(1).astype(int) - 1, 0)
-            bi = res["bank_index"]
-            world = sm.episode_world(res, np.arange(n), np.zeros(n, int), last,
-                                     [bank.scenes[i] for i in bi], bank.on_table[bi])  # fmt: skip
-        parts = [None if world is None else jax.tree.map(lambda a, i=i: a[i : i + batch], world)
-                 for i in range(0, n, batch)]  # fmt: skip
-        emb = np.concatenate([np.asarray(summ(jnp.asarray(acts[i : i + batch]), w))
-                              for i, w in zip(range(0, n, batch), parts, strict=True)])  # fmt: skip
+        if cfg.cotrl.sum_world:
+            world = whole_world(res, [env.bank.scenes[i] for i in bi], env.bank.on_table[bi])
+        ids, mask = episode_summaries(cfg, res, world, sg, sp, min(cfg.train.eval_batch, n))
         goal = np.asarray(table.goal)[res["bank_index"]]
-        clip = np.asarray(reward.clip_score(jnp.asarray(emb), jnp.asarray(goal), cfg.cotrl.clip_w))
+        emb = embed(jnp.asarray(ids), jnp.asarray(mask))
+        clip = np.asarray(reward.clip_score(emb, jnp.asarray(goal), cfg.cotrl.clip_w))
         prog = starts - res["spatial_error_cm"]
         rows[name] = [np.asarray([[clip[i], prog[i], res["success"][i]]]) for i in range(n)]
-        print(name, report.fmt_rate(res["success"]), flush=True)
     return rows
 
 
@@ -184,7 +215,7 @@ def main() -> None:
     cfg = config_lib.apply_overrides(cfg, args.set)
     text = runs.load_text(run, cfg)
     g, params = runs.load_policy(run, cfg)
-    actors = ("expert", "random", "policy") if args.episodes > 0 else ()
+    actors = tuple(a[0] for a in ACTORS) if args.episodes > 0 else ()
     eps = episodes(cfg, run, text, g, params, args.episodes) if actors else {}
     cands = candidates(cfg, run, text, g, params, args.keys)
     c = cfg.cotrl

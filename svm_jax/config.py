@@ -377,6 +377,11 @@ class TrainConfig:
     colours; the geometry, and so ``summarizer.World``'s features, unchanged; the text
     rewritten for the new colours), so a ``cotrl.sum_world`` summarizer learns to name
     colours from its object tokens instead of remembering episodes. 0 = none."""
+    sum_prefixes: int = 0
+    """Summarizer pairs per demonstration that run from its start to a random step before
+    it ended (at least ``cotrl.beam_horizon`` steps; their motion is the target): long
+    trajectories that did not (yet) succeed, so the summarizer cannot read success off
+    a trajectory's length. 0 = none."""
     bc_steps: int = 150
     """Supervised pretraining steps (eq. 6, teacher forcing)."""
     bc_batch: int = 8

@@ -334,28 +334,30 @@ def phase_text(run: Run) -> dict:
     return summary | {"seconds": round(time.time() - t0, 1)}
 
 
-def _summarizer_data(cfg: Config, demo_dir: Path, tok: Any):
+def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: Any):
     """Summarizer pairs from the demonstrations: each full episode (its description when
-    it succeeded, else its motion) and 4 windows of the beam horizon T per episode at
+    it succeeded, else its motion), 4 windows of the beam horizon T per episode at
     random starts (what a CoT-RL candidate is summarised from: its motion, or the
-    description where the window ends a successful episode). With ``cotrl.sum_world``
+    description where the window ends a successful episode) and ``train.sum_prefixes``
+    prefixes of each episode that stop before its end (their motion). With ``cotrl.sum_world``
     each pair carries its objects and first and last observation (``summarizer.World``),
     and ``train.sum_recolor`` recoloured copies."""
     from svm_jax.cotrl import summarizer as sm
-    from svm_jax.data import demos
     from svm_jax.env.spec import ObjectDesc, spec_from_json
     from svm_jax.text import encode
 
-    data, meta = demos.load(demo_dir)
     rng = np.random.default_rng(cfg.seed)
     n, t_all = data["valid"].shape
     lengths = data["valid"].sum(1).astype(int)
     h = np.minimum(cfg.cotrl.beam_horizon, lengths)
     e = rng.integers(0, n, size=4 * n)
     ws = rng.integers(0, np.maximum(lengths[e] - h[e], 0) + 1)
-    rows = np.concatenate([np.arange(n), e])
-    start = np.concatenate([np.zeros(n, int), ws])
-    stop = np.concatenate([lengths, ws + h[e]])  # exclusive
+    # prefixes: from the start to a step before the end (episodes end when they succeed)
+    pe = np.repeat(np.flatnonzero(lengths > h + 1), cfg.train.sum_prefixes)
+    cut = rng.integers(h[pe] + 1, lengths[pe]) if len(pe) else pe  # in [h + 1, length)
+    rows = np.concatenate([np.arange(n), e, pe])
+    start = np.concatenate([np.zeros(n, int), ws, np.zeros(len(pe), int)])
+    stop = np.concatenate([lengths, ws + h[e], cut])  # exclusive
     j = np.arange(t_all)
     acts = data["actions"][rows[:, None], np.minimum(start[:, None] + j, t_all - 1)]
     valid = (j[None] < (stop - start)[:, None]).astype(np.float32)
@@ -397,9 +399,10 @@ def recolor(scenes: list[tuple], rng: np.random.Generator) -> list[tuple]:
 def phase_summarizer(run: Run, text) -> dict:
     from svm_jax.checkpoint import PhaseCheckpoints
     from svm_jax.cotrl import summarizer as sm
+    from svm_jax.data import demos
 
     cfg = run.cfg
-    data = _summarizer_data(cfg, run.root / "demos", text.tok)
+    data = summarizer_data(cfg, *demos.load(run.root / "demos"), text.tok)
     model = sm.build(cfg, nnx.Rngs(cfg.seed + 21))
     t = cfg.train
     model, hist = sm.train_summarizer(model, data, steps=t.sum_steps, lr=cfg.cotrl.sum_lr,

@@ -387,19 +387,51 @@ def test_the_default_encoder_without_its_package_stops_before_anything_is_writte
     assert cfg.text.instruction_width == cfg.text.d_model
 
 
+def test_summarizer_prefix_pairs_stop_before_the_end(expert_demo_dir, tmp_path):
+    """train.sum_prefixes: per demonstration longer than T + 1 steps, that many pairs from
+    its start to a step in [T + 1, its length), each with its motion as the target (not
+    the task's description, which only an episode's end earns)."""
+    import dataclasses
+
+    from svm_jax.data import demos
+    from svm_jax.env import language
+    from svm_jax.env.spec import ObjectDesc, spec_from_json
+    from svm_jax.text import train_tokenizer
+
+    cfg = config_lib.get_preset("tiny")
+    cfg = dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, sum_recolor=0, sum_prefixes=3)
+    )
+    tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
+    d, meta = demos.load(expert_demo_dir)
+    data = train.summarizer_data(cfg, d, meta, tok)
+    n, h = len(d["success"]), cfg.cotrl.beam_horizon
+    lengths = d["valid"].sum(1).astype(int)
+    long = np.flatnonzero(lengths > h + 1)
+    assert long.size and data.symbols.shape[0] == 5 * n + 3 * long.size
+    steps = (np.asarray(data.lengths) * np.asarray(data.mask)).sum(1)[5 * n :]
+    ep = np.repeat(long, 3)
+    assert ((steps > h) & (steps < lengths[ep])).all()
+    texts = tok.batch_decode(np.asarray(data.targets)[5 * n :], skip_special_tokens=True)
+    for t, i in zip(texts, ep, strict=True):
+        scene = tuple(ObjectDesc(**o) for o in meta["scenes"][i])
+        assert t.strip() != language.description(spec_from_json(meta["specs"][i]), scene)
+
+
 def test_summarizer_pairs_carry_recoloured_copies_of_each_world(expert_demo_dir, tmp_path):
     """train.sum_recolor copies: the same geometry and shapes, the colours permuted in the
     object tokens and, word for word, in the target texts."""
     import dataclasses
 
     from svm_jax.cotrl import summarizer as sm
+    from svm_jax.data import demos
     from svm_jax.env import language
     from svm_jax.text import train_tokenizer
 
     cfg = config_lib.get_preset("tiny")
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sum_recolor=2))
     tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
-    data = train._summarizer_data(cfg, expert_demo_dir, tok)
+    data = train.summarizer_data(cfg, *demos.load(expert_demo_dir), tok)
     m = data.symbols.shape[0] // 3  # the pairs of one copy: 4 episodes and 16 windows
     assert m == 4 + 16 and data.world.ids.shape == (3 * m, cfg.env.max_objects, 3)
     ids = np.asarray(data.world.ids).reshape(3, m, -1, 3)

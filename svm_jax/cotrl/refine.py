@@ -25,6 +25,28 @@ from svm_jax.env.rollout import freeze_metrics
 from svm_jax.models.fusion import Gates
 
 
+def summary_tokens(
+    sum_graphdef: nnx.GraphDef,
+    sum_params: nnx.State,
+    actions: jax.Array,
+    cfg: Config,
+    world: summarizer.World | None = None,
+    valid: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """Candidates' actions [N, T, 7] (and their ``summarizer.World`` [N, ...], which a
+    ``cotrl.sum_world`` summarizer reads; ``valid`` [N, T]: the steps that were taken,
+    all when None) -> the greedy summaries of what the controller executes
+    (``tabletop.executed``: no roll or pitch when upright): ids, mask [N, summary_len],
+    eos-terminated, as phi reads them."""
+    c = cfg.cotrl
+    acts = tabletop.executed(actions, cfg.env.upright)
+    symbols, lengths, mask = q.quantize_runs(acts, valid, c.quant_deadband)
+    toks = summarizer.summarize(
+        sum_graphdef, sum_params, symbols, lengths, mask, c.summary_len, world
+    )
+    return reward.ensure_eos(*summarizer.summary_mask(toks))
+
+
 def summary_embedding(
     sum_graphdef: nnx.GraphDef,
     sum_params: nnx.State,
@@ -33,18 +55,10 @@ def summary_embedding(
     actions: jax.Array,
     cfg: Config,
     world: summarizer.World | None = None,
+    valid: jax.Array | None = None,
 ) -> jax.Array:
-    """Candidates' actions [N, T, 7] (and their ``summarizer.World`` [N, ...], which a
-    ``cotrl.sum_world`` summarizer reads) -> phi(S) [N, d_proj] of their greedy
-    summaries, of what the controller executes (``tabletop.executed``: no roll or pitch
-    when upright)."""
-    c = cfg.cotrl
-    acts = tabletop.executed(actions, cfg.env.upright)
-    symbols, lengths, mask = q.quantize_runs(acts, None, c.quant_deadband)
-    toks = summarizer.summarize(
-        sum_graphdef, sum_params, symbols, lengths, mask, c.summary_len, world
-    )
-    ids, smask = reward.ensure_eos(*summarizer.summary_mask(toks))
+    """phi(S) [N, d_proj] of ``summary_tokens``' summaries."""
+    ids, smask = summary_tokens(sum_graphdef, sum_params, actions, cfg, world, valid)
     return reward.embed(phi_graphdef, phi_params, ids, smask)
 
 

@@ -232,6 +232,19 @@ def load(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     return data, meta
 
 
+PER_EPISODE_META = ("instructions", "specs", "families", "scenes", "on_table")
+
+
+def select(
+    data: dict[str, np.ndarray], meta: dict, episodes: np.ndarray
+) -> tuple[dict[str, np.ndarray], dict]:
+    """The demonstrations ``episodes`` (indices) of a loaded set: its arrays' rows and
+    its meta's per-episode lists."""
+    idx = np.asarray(episodes, int)
+    sub = {k: v[idx] for k, v in data.items()}
+    return sub, meta | {k: [meta[k][i] for i in idx] for k in PER_EPISODE_META if k in meta}
+
+
 POINTED = ("place_offset", "stack", "inside", "push")
 """Families whose spec names (A, B): the moved object and its reference."""
 
