@@ -165,16 +165,22 @@ def whole_world(res: dict, scenes: list, on_table: np.ndarray) -> sm.World:
     return sm.episode_world(res, np.arange(n), np.zeros(n, int), last, scenes, on_table)
 
 
-def episode_summaries(cfg, res: dict, world, sg, sp, batch: int) -> tuple[np.ndarray, ...]:
-    """Summaries of whole episodes as a candidate's are made: their executed actions up
-    to the episode's end and, for a ``cotrl.sum_world`` summarizer, their ``world``
-    (``whole_world``; None otherwise) -> ids, mask [n, L]."""
+def summary_fn(cfg, sum_graphdef):
+    """A jitted (sum_params, actions, world, valid) -> ``refine.summary_tokens``' ids, mask:
+    compiled once per batch shape, whatever the summarizer's parameters."""
+    return jax.jit(lambda sp, a, w, v: refine.summary_tokens(sum_graphdef, sp, a, cfg, w, v))
+
+
+def episode_summaries(fn, sp, res: dict, world, batch: int) -> tuple[np.ndarray, ...]:
+    """Summaries of whole episodes as a candidate's are made (``fn``: ``summary_fn``;
+    sp: the summarizer's parameters): their executed actions up to the episode's end
+    and, for a ``cotrl.sum_world`` summarizer, their ``world`` (``whole_world``; None
+    otherwise) -> ids, mask [n, L]."""
     n = len(res["success"])
     acts, valid = res["executed"], res["valid"]
-    f = jax.jit(lambda a, w, v: refine.summary_tokens(sg, sp, a, cfg, w, v))
     cut = lambda a, i: jnp.asarray(a[i : i + batch])  # noqa: E731
-    parts = [jax.device_get(f(cut(acts, i), None if world is None else
-                              jax.tree.map(lambda a, i=i: cut(a, i), world), cut(valid, i)))
+    parts = [jax.device_get(fn(sp, cut(acts, i), None if world is None else
+                               jax.tree.map(lambda a, i=i: cut(a, i), world), cut(valid, i)))
              for i in range(0, n, batch)]  # fmt: skip
     return tuple(np.concatenate([p[j] for p in parts]) for j in range(2))
 
@@ -184,6 +190,7 @@ def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarr
     env, res_by, starts = rollouts(cfg, text, g, params, n)
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
     sg, sp = runs.load_summarizer(run, cfg)
+    summarize = summary_fn(cfg, sg)
     embed = jax.jit(lambda i, m: reward.embed(text.phi_graphdef, text.phi_params, i, m))
     rows = {}
     for name, res in res_by.items():
@@ -191,7 +198,7 @@ def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarr
         world = None
         if cfg.cotrl.sum_world:
             world = whole_world(res, [env.bank.scenes[i] for i in bi], env.bank.on_table[bi])
-        ids, mask = episode_summaries(cfg, res, world, sg, sp, min(cfg.train.eval_batch, n))
+        ids, mask = episode_summaries(summarize, sp, res, world, min(cfg.train.eval_batch, n))
         goal = np.asarray(table.goal)[res["bank_index"]]
         emb = embed(jnp.asarray(ids), jnp.asarray(mask))
         clip = np.asarray(reward.clip_score(emb, jnp.asarray(goal), cfg.cotrl.clip_w))

@@ -40,7 +40,15 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
-from reward_validity import auc, bootstrap, episode_summaries, fmt_ci, rollouts, whole_world  # noqa: E402,I001
+from reward_validity import (  # noqa: E402
+    auc,
+    bootstrap,
+    episode_summaries,
+    fmt_ci,
+    rollouts,
+    summary_fn,
+    whole_world,
+)
 
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax import report, runs, train  # noqa: E402
@@ -78,18 +86,17 @@ def from_bank(res: dict, bank) -> Episodes:
                     bank.on_table[bi], [bank.instructions[i] for i in bi])  # fmt: skip
 
 
-def measure(cfg, text, sg, sp, ep: Episodes) -> dict[str, np.ndarray]:
+def measure(cfg, text, embed, summarize, sp, ep: Episodes) -> dict[str, np.ndarray]:
     """Per episode: success, summary == target, says done, CLIPScore of the summary and
-    of the target text."""
+    of the target text (``embed``: jitted phi; ``summarize``: ``summary_fn``)."""
     world = ep.world if cfg.cotrl.sum_world else None
-    ids, mask = episode_summaries(cfg, ep.res, world, sg, sp, min(cfg.train.eval_batch, 64))
+    ids, mask = episode_summaries(summarize, sp, ep.res, world, min(cfg.train.eval_batch, 64))
     summ = [s.strip() for s in text.tok.batch_decode(ids * mask, skip_special_tokens=True)]
     acts = ep.res["executed"] * ep.res["valid"][..., None]
     ok = ep.res["success"]
     _, target = sm.demo_texts(acts, ep.res["valid"], ok, ep.specs, ep.scenes,
                               cfg.cotrl.quant_deadband)  # fmt: skip
     done = [language.description(s, sc) for s, sc in zip(ep.specs, ep.scenes, strict=True)]
-    embed = jax.jit(lambda i, m: reward.embed(text.phi_graphdef, text.phi_params, i, m))
 
     def phi(texts, length):
         i, m = encode(text.tok, texts, length)
@@ -145,6 +152,7 @@ def main() -> None:
         env, res_by, _ = rollouts(base, text, g, params, args.episodes)
         sets += [(f"{name} episodes", from_bank(res, env.bank)) for name, res in res_by.items()]
     rows, notes = [], []
+    embed = jax.jit(lambda i, m: reward.embed(text.phi_graphdef, text.phi_params, i, m))
     for name, overrides in variants:
         cfg = config_lib.apply_overrides(base, overrides)
         pairs = train.summarizer_data(cfg, train_d, train_m, text.tok)
@@ -154,12 +162,13 @@ def main() -> None:
             lr=cfg.cotrl.sum_lr, batch_size=cfg.train.sum_batch, seed=cfg.seed,
         )  # fmt: skip
         sg, sp = nnx.split(model)
+        summarize = summary_fn(cfg, sg)  # compiled once for all the sets
         notes.append(f"- {name} ({' '.join(overrides) or 'no overrides'}): "
                      f"{pairs.symbols.shape[0]} pairs, {cfg.train.sum_steps} steps in "
                      f"{time.time() - t0:.0f} s, final token accuracy "
                      f"{hist[-1]['token_accuracy']:.3f}")  # fmt: skip
         for set_name, ep in sets:
-            m = measure(cfg, text, sg, sp, ep)
+            m = measure(cfg, text, embed, summarize, sp, ep)
             rows.append(row(name, set_name, m))
             print(" | ".join(rows[-1]), "\n  e.g.", m["example"][0], flush=True)
     c = base.cotrl
