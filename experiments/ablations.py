@@ -144,7 +144,9 @@ class CoTRL:
         self.env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="train")
         self.sum_graphdef, sum_params = load_summarizer(run_dir, cfg)
         t = instruction_table(text, self.env.bank.instructions, cfg.text.max_len)
-        self.frozen = train_step.make_frozen(t, self.env.bank, sum_params, text.phi_params)
+        self.frozen = train_step.make_frozen(
+            t, self.env.bank, sum_params, text.phi_params, text.tok
+        )
 
     def __call__(self, cfg, graphdef, params, gates: Gates, seeds: int) -> tuple:
         """(params [M, ...], clip_score [M, steps], seconds, compiles). Model m of seed s

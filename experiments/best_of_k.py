@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> None:
     sg, sp = runs.load_summarizer(run, cfg)
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    frozen = train_step.make_frozen(table, env.bank, sp, text.phi_params)
+    frozen = train_step.make_frozen(table, env.bank, sp, text.phi_params, text.tok)
 
     t0 = time.time()
     alone = phase_success.roll(env, cfg, g, agent.policy_actor(g, params, table)[1], episodes)

@@ -58,7 +58,7 @@ def setup(run: Path):
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(7), B))
     idx = states.info["ep"].index
     obs = beam.policy_obs(states.obs)
-    objects = train_step.object_table(env.bank)
+    objects = train_step.object_table(env.bank, text.tok)
     world = (obs, table.tokens[idx], table.mask[idx], table.goal[idx], objects[idx])
     return cfg, text, (g, p0), (sg, sp), world
 

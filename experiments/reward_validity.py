@@ -156,13 +156,13 @@ def rollouts(cfg, text, g, params, n: int) -> tuple[Any, dict[str, dict], np.nda
     return env, out, starts
 
 
-def whole_world(res: dict, scenes: list, on_table: np.ndarray) -> sm.World:
+def whole_world(res: dict, scenes: list, on_table: np.ndarray, tok=None) -> sm.World:
     """The ``summarizer.World`` of whole episodes (``demos.generate``'s arrays ``res``,
     with observations; their scenes and on_table [n, K]): their first observation and
-    their last."""
+    their last (and, with ``tok``, the objects' names a pointer summarizer writes)."""
     n = len(res["success"])
     last = np.maximum(res["valid"].sum(1).astype(int) - 1, 0)
-    return sm.episode_world(res, np.arange(n), np.zeros(n, int), last, scenes, on_table)
+    return sm.episode_world(res, np.arange(n), np.zeros(n, int), last, scenes, on_table, tok)
 
 
 def summary_fn(cfg, sum_graphdef):
@@ -197,7 +197,8 @@ def episodes(cfg, run: Path, text, g, params, n: int) -> dict[str, list[np.ndarr
         bi = res["bank_index"]
         world = None
         if cfg.cotrl.sum_world:
-            world = whole_world(res, [env.bank.scenes[i] for i in bi], env.bank.on_table[bi])
+            world = whole_world(res, [env.bank.scenes[i] for i in bi], env.bank.on_table[bi],
+                                text.tok)  # fmt: skip
         ids, mask = episode_summaries(summarize, sp, res, world, min(cfg.train.eval_batch, n))
         goal = np.asarray(table.goal)[res["bank_index"]]
         emb = embed(jnp.asarray(ids), jnp.asarray(mask))

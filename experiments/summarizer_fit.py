@@ -66,24 +66,24 @@ class Episodes:
     """One set of episodes to summarize: executed actions, valid steps, success, the
     task's spec, scene and instruction per episode, and their World."""
 
-    def __init__(self, res: dict, specs: list, scenes: list, on_table, instructions: list):
+    def __init__(self, res: dict, specs: list, scenes: list, on_table, instructions: list, tok):
         self.res, self.specs, self.scenes, self.instructions = res, specs, scenes, instructions
-        self.world = whole_world(res, scenes, on_table)
+        self.world = whole_world(res, scenes, on_table, tok)
 
 
-def from_demos(data: dict, meta: dict) -> Episodes:
+def from_demos(data: dict, meta: dict, tok) -> Episodes:
     """Demonstrations as Episodes: the actions they were labelled with were executed
     (up to their DART noise)."""
     res = data | {"executed": data["actions"]}
     scenes = [tuple(ObjectDesc(**o) for o in sc) for sc in meta["scenes"]]
     specs = [spec_from_json(s) for s in meta["specs"]]
-    return Episodes(res, specs, scenes, np.asarray(meta["on_table"]), meta["instructions"])
+    return Episodes(res, specs, scenes, np.asarray(meta["on_table"]), meta["instructions"], tok)
 
 
-def from_bank(res: dict, bank) -> Episodes:
+def from_bank(res: dict, bank, tok) -> Episodes:
     bi = res["bank_index"]
     return Episodes(res, [bank.specs[i] for i in bi], [bank.scenes[i] for i in bi],
-                    bank.on_table[bi], [bank.instructions[i] for i in bi])  # fmt: skip
+                    bank.on_table[bi], [bank.instructions[i] for i in bi], tok)  # fmt: skip
 
 
 def measure(cfg, text, embed, summarize, sp, ep: Episodes) -> dict[str, np.ndarray]:
@@ -145,12 +145,14 @@ def main() -> None:
     if not 0 < args.hold < n:
         raise SystemExit(f"summarizer_fit: --hold {args.hold} outside 1..{n - 1}")
     train_d, train_m = demos.select(data, meta, np.arange(n - args.hold))
-    held = from_demos(*demos.select(data, meta, np.arange(n - args.hold, n)))
+    held = from_demos(*demos.select(data, meta, np.arange(n - args.hold, n)), text.tok)
     sets = [("held-out demonstrations", held)]
     if args.episodes > 0:
         g, params = runs.load_policy(run, base)
         env, res_by, _ = rollouts(base, text, g, params, args.episodes)
-        sets += [(f"{name} episodes", from_bank(res, env.bank)) for name, res in res_by.items()]
+        sets += [
+            (f"{name} episodes", from_bank(res, env.bank, text.tok)) for name, res in res_by.items()
+        ]
     rows, notes = [], []
     embed = jax.jit(lambda i, m: reward.embed(text.phi_graphdef, text.phi_params, i, m))
     for name, overrides in variants:

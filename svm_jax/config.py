@@ -298,6 +298,10 @@ class CotrlConfig:
     sum_world: bool = True
     """The summarizer also reads one token per object (identity, and where it was and ended
     up: ``summarizer.World``); False: the paper's symbols only, which cannot name objects."""
+    sum_pointer: bool = False
+    """The summarizer's decoder names an object by pointing at its token (written out as
+    the object's name), instead of spelling its colour, shape and size from the
+    vocabulary (needs ``sum_world``)."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3

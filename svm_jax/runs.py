@@ -170,7 +170,7 @@ def cotrl_context(
         g, params = load_policy(run_root, cfg, phases=phases)
         sg, sp = load_summarizer(run_root, cfg)
     table = instruction_table(text, env.bank.instructions, cfg.text.max_len)
-    frozen = train_step.make_frozen(table, env.bank, sp, text.phi_params)
+    frozen = train_step.make_frozen(table, env.bank, sp, text.phi_params, text.tok)
     if mesh is not None:
         frozen = sharding.place_replicated(frozen, mesh)
     tx = ppo.make_optimizer(cfg.cotrl)

@@ -369,15 +369,24 @@ def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: A
     world = cfg.cotrl.sum_world
     feats = sm.episode_world(data, rows, start, last, scenes, on_table).feats if world else None
     copies = [scenes] + [recolor(scenes, rng) for _ in range(cfg.train.sum_recolor if world else 0)]
-    runs, texts, ids = None, [], []
+    pointer = cfg.cotrl.sum_pointer
+    runs, texts, ids, names = None, [], [], []
     for sc in copies:  # the copies share the actions: quantized once
         runs, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband, runs)
         texts += tx
         if world:
             ids.append(sm.object_ids(sc, on_table))
+        if pointer:
+            names.append(sm.object_names(sc, on_table, tok))
     allruns = tuple(np.tile(np.asarray(a), (len(copies), 1)) for a in runs)
-    w = sm.World(np.concatenate(ids), np.tile(feats, (len(copies), 1, 1))) if world else None
+    w = None
+    if world:
+        w = sm.World(np.concatenate(ids), np.tile(feats, (len(copies), 1, 1)),
+                     np.concatenate(names) if pointer else None)  # fmt: skip
     ids_t, mask_t = encode(tok, texts, cfg.cotrl.summary_len)
+    if pointer:  # each object's name becomes one pointer token
+        ids_t = sm.pointer_targets(ids_t, w.names, cfg.text.vocab_size)
+        mask_t = (ids_t != tok.pad_token_id).astype(mask_t.dtype)
     return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w)
 
 

@@ -183,7 +183,7 @@ def cotrl(out: Path) -> None:
     tg, tp = nnx.split(build_encoder(cfg.text, rngs=fast_rngs(3)))  # the default, MiniLM
     text_tok = instruction_tokenizer(cfg.text)
     tables = train_step.frozen_tables(tg, tp, fg, fp, tok, env.bank.instructions, 16, text_tok)
-    frozen = jax.device_get(train_step.make_frozen(tables, env.bank, sp, fp))
+    frozen = jax.device_get(train_step.make_frozen(tables, env.bank, sp, fp, tok))
     tx = ppo.make_optimizer(cfg.cotrl)
     pp = jax.device_get(pp)
     res = {}

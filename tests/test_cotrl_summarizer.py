@@ -204,3 +204,87 @@ def test_a_symbols_only_checkpoint_is_refused_by_a_world_summarizer(tmp_path):
     load_summarizer(tmp_path, SYMBOLS_ONLY)  # its own config restores
     with pytest.raises(TrainingError, match="sum_world=True"):
         load_summarizer(tmp_path, CFG)
+
+
+POINTER = dataclasses.replace(CFG, cotrl=dataclasses.replace(CFG.cotrl, sum_pointer=True))
+
+
+def _moved_object_pairs(n: int, seed: int, tok, names: bool = False):
+    """n scenes of 3 distinct objects; one is lifted after the same motion; the text
+    names it as ``language.refer`` does -> (SummaryBatch, texts)."""
+    k = CFG.env.max_objects
+    rng = np.random.default_rng(seed)
+    colors, shapes = ("red", "blue", "green", "yellow"), ("cube", "can", "mug", "bowl")
+    seq = ["move-left"] * 4 + ["pick", "move-up", "move-up"]
+    sym = np.asarray([[q.ID[x] for x in seq]] * n, np.int32)
+    runs = jax.device_get(q.collapse(sym))
+    on = np.zeros((n, k))
+    on[:, :3] = 1  # noqa: E702
+    pos0 = np.zeros((n, k, 3))
+    pos0[:, :3, :2] = rng.uniform(0.0, 0.3, (n, 3, 2))
+    moved = rng.integers(0, 3, n)
+    pos1 = pos0.copy()
+    pos1[np.arange(n), moved, 2] += 0.1  # the one lifted
+    scenes, texts = [], []
+    combos = [(c, s) for c in colors for s in shapes]
+    for i in range(n):
+        pick = rng.choice(len(combos), 3, replace=False)
+        scenes.append(tuple(ObjectDesc(*combos[j]) for j in pick))
+        texts.append(language.describe_motion(seq, obj=language.refer(int(moved[i]), scenes[-1])))
+    world = sm.World(sm.object_ids(scenes, on),
+                     np.asarray(sm.world_features(_seen(pos0, on), _seen(pos1, on))),
+                     sm.object_names(scenes, on, tok) if names else None)  # fmt: skip
+    ids, mask = encode(tok, texts, TEXT_LEN)
+    if names:
+        ids = sm.pointer_targets(ids, world.names, CFG.text.vocab_size)
+        mask = (ids != 0).astype(mask.dtype)
+    return sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world), texts
+
+
+def test_pointer_targets_round_trip_through_expand_pointers(tok):
+    k = CFG.env.max_objects
+    scenes = [
+        (ObjectDesc("red", "cube", "small"), ObjectDesc("red", "cube", "large"),
+         ObjectDesc("blue", "mug")),
+        (ObjectDesc("green", "can"), ObjectDesc("yellow", "bowl"), ObjectDesc("red", "cube")),
+    ]  # fmt: skip
+    on = np.zeros((2, k))
+    on[:, :3] = 1
+    texts = [
+        language.description(TaskSpec("stack", (0, 1)), scenes[0]),
+        language.describe_motion(["pick", "move-up", "place"], obj=language.refer(1, scenes[1]))
+        + " near " + language.refer(2, scenes[1]),
+    ]  # fmt: skip
+    names = sm.object_names(scenes, on, tok)
+    assert names[0, 3:].sum() == 0  # off the table: no name
+    ids, _ = encode(tok, texts, TEXT_LEN)
+    ptr = sm.pointer_targets(ids, names, CFG.text.vocab_size)
+    assert (ptr >= CFG.text.vocab_size).sum(1).tolist() == [2, 2]
+    assert ptr[0][ptr[0] >= CFG.text.vocab_size].tolist() == [
+        CFG.text.vocab_size + s for s in (0, 1)
+    ]
+    back = jax.jit(sm.expand_pointers, static_argnums=(2, 3))(ptr, names, CFG.text.vocab_size,
+                                                              TEXT_LEN)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(back), ids)
+
+
+def test_pointer_summarizer_names_the_moved_object_in_new_scenes(tok):
+    """Trained on 48 scenes, it writes the moved object's name in 32 scenes it has not
+    seen (the names are copied from the object tokens, not spelled from memory)."""
+    train, _ = _moved_object_pairs(48, seed=0, tok=tok, names=True)
+    test, want = _moved_object_pairs(32, seed=1, tok=tok, names=True)
+    model, hist = sm.train_summarizer(sm.build(POINTER, fast_rngs(0)), train, steps=150,
+                                      batch_size=16, lr=5e-3)  # fmt: skip
+    g, p = nnx.split(model)
+    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
+        g, p, test.symbols, test.lengths, test.mask, TEXT_LEN, test.world
+    )
+    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
+    want = tok.batch_decode(encode(tok, want, TEXT_LEN)[0], skip_special_tokens=True)
+    exact = sum(d == t for d, t in zip(decoded, want, strict=True))
+    print(f"pointer summarizer: {exact}/32 new scenes exact, loss "
+          f"{hist[0]['loss']:.2f} -> {hist[-1]['loss']:.3f}; e.g. {decoded[0]!r}")  # fmt: skip
+    assert exact >= 0.75 * 32
+    with pytest.raises(ValueError, match="World.names"):
+        sm.summarize(g, p, test.symbols, test.lengths, test.mask, TEXT_LEN,
+                     test.world._replace(names=None))  # fmt: skip

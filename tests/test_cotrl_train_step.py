@@ -39,7 +39,7 @@ def parts(tmp_path_factory):
     tg, tp = nnx.split(build_encoder(CFG.text, rngs=fast_rngs(3)))  # the default, MiniLM
     text_tok = instruction_tokenizer(CFG.text)
     tables = train_step.frozen_tables(tg, tp, fg, fp, tok, env.bank.instructions, 16, text_tok)
-    frozen = train_step.make_frozen(tables, env.bank, sp, fp)
+    frozen = train_step.make_frozen(tables, env.bank, sp, fp, tok)
     return env, pg, pp, sg, fg, frozen
 
 

@@ -109,7 +109,7 @@ def main(argv: list[str]) -> None:
         env.bank.instructions,
         cfg.text.max_len,
     )
-    frozen = train_step.make_frozen(table, env.bank, sp, fp)
+    frozen = train_step.make_frozen(table, env.bank, sp, fp, tok)
     tx = ppo.make_optimizer(c)
     step = train_step.make_train_step(cfg, env, pg, sg, fg, tx, mesh=mesh)
     ts = sharding.place_params(train_step.init_train_state(pp, tx), mesh)

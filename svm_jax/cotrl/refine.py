@@ -66,19 +66,24 @@ def candidate_world(cfg: Config, objects: Any, index: jax.Array, start: Any, end
     """The ``summarizer.World`` of candidates that started from observation ``start``
     (leaves [*B, ...]) and ended at ``end`` ([*B, K, ...]) in episodes of bank ``index``
     [*B], flattened to [prod(B) K, ...]; ``objects``: the bank's ``train_step.object_table``
-    (``Frozen.objects``). None when the summarizer reads symbols only."""
+    (``Frozen.objects``; with names for a ``cotrl.sum_pointer`` summarizer). None when the
+    summarizer reads symbols only."""
     if not cfg.cotrl.sum_world:
         return None
     if objects is None:
         raise ValueError("cotrl.sum_world: no object table (Frozen.objects is None; "
                          "build it with train_step.object_table(bank))")  # fmt: skip
+    if cfg.cotrl.sum_pointer and objects.shape[-1] == 3:
+        raise ValueError("cotrl.sum_pointer: the object table has no names "
+                         "(build it with train_step.object_table(bank, tok))")  # fmt: skip
     k = end.boxes.shape[len(index.shape)]
-    ids = jnp.broadcast_to(objects[index][..., None, :, :],
-                           (*index.shape, k, *objects.shape[1:]))  # fmt: skip
+    table = jnp.broadcast_to(objects[index][..., None, :, :],
+                             (*index.shape, k, *objects.shape[1:]))  # fmt: skip
     start = jax.tree.map(lambda a: jnp.expand_dims(a, len(index.shape)), start)
     feats = summarizer.world_features(start, end)
     flat = lambda a: a.reshape(-1, *a.shape[len(index.shape) + 1 :])  # noqa: E731
-    return summarizer.World(flat(ids), flat(feats))
+    names = flat(table[..., 3:]) if cfg.cotrl.sum_pointer else None
+    return summarizer.World(flat(table[..., :3]), flat(feats), names)
 
 
 class Choice(NamedTuple):

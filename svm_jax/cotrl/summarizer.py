@@ -47,7 +47,7 @@ from svm_jax.cotrl import quantize as q
 from svm_jax.env.spec import SEEN_COLORS, SEEN_SHAPES, SIZES, UNSEEN_COLORS, UNSEEN_SHAPES
 from svm_jax.text.api import build_seq2seq
 from svm_jax.text.layers import attention, key_mask
-from svm_jax.text.t5 import greedy_decode
+from svm_jax.text.t5 import greedy
 
 LENGTH_BUCKETS = (0, 1, 3, 8)
 """Run length n -> bucket = #{b in LENGTH_BUCKETS[1:] : n >= b} (0 = padding)."""
@@ -55,11 +55,14 @@ LENGTH_BUCKETS = (0, 1, 3, 8)
 
 class World(NamedTuple):
     """What the summarizer reads of the world beside the symbols: ids [N, K, 3] int32
-    (``object_ids``: colour, shape, size; 0 where no object) and feats [N, K, F]
-    (``world_features`` of the trajectory's first and last observation)."""
+    (``object_ids``: colour, shape, size; 0 where no object), feats [N, K, F]
+    (``world_features`` of the trajectory's first and last observation) and, for a
+    ``cotrl.sum_pointer`` summarizer, names [N, K, NAME_LEN] (``object_names``: the tokens
+    a pointer to each object is written as)."""
 
     ids: jax.Array
     feats: jax.Array
+    names: jax.Array | None = None
 
 
 class SummaryBatch(NamedTuple):
@@ -82,6 +85,10 @@ MOVED = 0.01
 """Least shift of a box's centre (image widths) for ``world_features`` to name a mover."""
 
 
+NAME_LEN = 8
+"""Token slots of one object's referring expression in ``World.names``."""
+
+
 def world_dim(k: int) -> int:
     """F of ``world_features`` for K object slots."""
     return 16 + 8 * k
@@ -99,6 +106,80 @@ def object_ids(scenes: Sequence[Sequence[Any]], on_table: np.ndarray) -> np.ndar
                 out[i, k] = (COLORS.index(o.color) + 1, SHAPES.index(o.shape) + 1,
                              SIZES.index(o.size) + 1)  # fmt: skip
     return out
+
+
+def object_names(scenes: Sequence[Sequence[Any]], on_table: np.ndarray, tok: Any) -> np.ndarray:
+    """Host side: int32 [N, K, NAME_LEN], the tokens (no special tokens, 0-padded) of
+    ``language.refer(k, scene)`` for each catalogue slot on the table ("the small red
+    cube": the words the texts use); zeros for a slot off the table or one that cannot be
+    told apart from another."""
+    from svm_jax.env import language
+
+    on = np.asarray(on_table, bool)
+    out = np.zeros((*on.shape, NAME_LEN), np.int32)
+    cache: dict[str, list[int]] = {}
+    for i, sc in enumerate(scenes):
+        for k in np.flatnonzero(on[i]):
+            try:
+                text = language.refer(int(k), tuple(sc))
+            except language.LanguageError:
+                continue
+            if text not in cache:
+                cache[text] = tok(text, add_special_tokens=False)["input_ids"]
+            t = cache[text]
+            if len(t) > NAME_LEN:
+                raise ValueError(f"{text!r} is {len(t)} tokens, over NAME_LEN = {NAME_LEN}")
+            out[i, k, : len(t)] = t
+    return out
+
+
+def pointer_targets(ids: np.ndarray, names: np.ndarray, vocab: int) -> np.ndarray:
+    """Host side: target tokens [N, L] with each object's name (``object_names``
+    [N, K, E]) replaced by one pointer token ``vocab + k`` (the longest name that matches
+    at a position); the rest shift left and the row is re-padded with 0.
+    ``expand_pointers`` undoes it."""
+    ids, names = np.asarray(ids), np.asarray(names)
+    n, length = ids.shape
+    e = names.shape[-1]
+    lens = (names != 0).sum(-1)  # [N, K]
+    padded = np.pad(ids, ((0, 0), (0, e)))
+    win = np.lib.stride_tricks.sliding_window_view(padded, e, axis=1)[:, :length]  # [N, L, E]
+    same = win[:, :, None, :] == names[:, None, :, :]  # [N, L, K, E]
+    inside = np.arange(e) < lens[:, None, :, None]
+    match = np.all(same | ~inside, -1) & (lens[:, None, :] > 0)  # [N, L, K]
+    best = np.where(match, lens[:, None, :], 0)
+    slot, span = best.argmax(-1), best.max(-1)  # [N, L]
+    out = np.zeros_like(ids)
+    for i in range(n):
+        row, p = [], 0
+        while p < length:
+            if span[i, p]:
+                row.append(vocab + slot[i, p])
+                p += span[i, p]
+            else:
+                row.append(ids[i, p])
+                p += 1
+        out[i, : len(row)] = row
+    return out
+
+
+def expand_pointers(tokens: jax.Array, names: jax.Array, vocab: int, length: int) -> jax.Array:
+    """Jittable: tokens [N, L] whose ids >= vocab point at object ``id - vocab`` -> [N,
+    length] with each pointer replaced by that object's name (names [N, K, E], 0-padded),
+    cut at ``length``, padded with 0."""
+    n, k, e = names.shape
+    ptr = tokens >= vocab
+    slot = jnp.clip(tokens - vocab, 0, k - 1)
+    name = jnp.take_along_axis(names, slot[..., None], axis=1)  # [N, L, E]
+    single = jnp.zeros_like(name).at[..., 0].set(tokens)
+    piece = jnp.where(ptr[..., None], name, single)
+    size = jnp.where(ptr, jnp.sum(name != 0, -1), 1)
+    pos = jnp.cumsum(size, -1) - size
+    j = jnp.arange(e)
+    dest = jnp.where(j < size[..., None], pos[..., None] + j, length)
+    rows = jnp.broadcast_to(jnp.arange(n)[:, None, None], dest.shape)
+    out = jnp.zeros((n, length), tokens.dtype)
+    return out.at[rows, dest].set(piece.astype(tokens.dtype), mode="drop")
 
 
 def world_features(start: Any, end: Any) -> jax.Array:
@@ -239,10 +320,17 @@ class SymbolEncoder(nnx.Module):
 
 
 class Summarizer(nnx.Module):
-    """Symbol encoder + T5 text decoder (``self.t5``; its decoder and lm_head are used)."""
+    """Symbol encoder + T5 text decoder (``self.t5``; its decoder and lm_head are used).
+
+    With ``cotrl.sum_pointer`` the decoder also points: each step's logits are the
+    vocabulary's and one per object token (its state against a projection of the
+    decoder's, masked where no object is); a pointer step's input is a projection of the
+    object's state. ``summarize`` writes each pointer out as the object's name."""
 
     def __init__(self, cfg: Config, *, rngs: nnx.Rngs):
         c = cfg.cotrl
+        if c.sum_pointer and not c.sum_world:
+            raise ValueError("cotrl.sum_pointer points at object tokens: it needs cotrl.sum_world")
         self.t5 = build_seq2seq(text_config(cfg), rngs=rngs)
         d_out = self.t5.config.d_model
         self.encoder = SymbolEncoder(
@@ -255,15 +343,52 @@ class Summarizer(nnx.Module):
             cfg.env.max_objects if c.sum_world else 0,
             rngs=rngs,
         )
+        self.objects = cfg.env.max_objects
+        self.pointer = (
+            nnx.Dict(
+                query=nnx.Linear(d_out, d_out, rngs=rngs),
+                embed=nnx.Linear(d_out, d_out, rngs=rngs),
+            )
+            if c.sum_pointer
+            else None
+        )
+
+    @property
+    def vocab(self) -> int:
+        """Vocabulary ids; a pointer summarizer's ids vocab + k point at object k."""
+        return self.t5.config.vocab_size
 
     def encode(
         self, symbols: jax.Array, lengths: jax.Array, mask: jax.Array, world: World | None = None
     ) -> tuple[jax.Array, jax.Array]:
         """Runs [N, S] (truncated to max_runs) and the World -> (states [N, S', d_t5],
-        mask [N, S'])."""
+        mask [N, S']); the last K states are the objects' when the encoder reads the world."""
         m = self.encoder.max_runs
         symbols, lengths, mask = symbols[:, :m], lengths[:, :m], mask[:, :m]
         return self.encoder(symbols, lengths, mask, world)
+
+    def logits(
+        self,
+        dec_ids: jax.Array,
+        enc: jax.Array,
+        enc_mask: jax.Array,
+        dec_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """Decoder inputs [N, L] -> logits [N, L, vocab (+ K pointers)] (float32)."""
+        t5 = self.t5
+        if self.pointer is None:
+            return t5.decode(dec_ids, enc, enc_mask, dec_mask)
+        k, vocab = self.objects, self.vocab
+        obj, obj_mask = enc[:, -k:], enc_mask[:, -k:]
+        ptr = dec_ids >= vocab
+        x = t5.shared(jnp.where(ptr, 0, dec_ids))
+        slot = jnp.clip(dec_ids - vocab, 0, k - 1)
+        xo = self.pointer["embed"](jnp.take_along_axis(obj, slot[..., None], axis=1))
+        h = t5.decoder_states(jnp.where(ptr[..., None], xo.astype(x.dtype), x), enc, enc_mask,
+                              dec_mask)  # fmt: skip
+        point = jnp.einsum("ntd,nkd->ntk", self.pointer["query"](h), obj) * obj.shape[-1] ** -0.5
+        point = jnp.where(obj_mask[:, None, :] > 0, point.astype(jnp.float32), -1e9)
+        return jnp.concatenate([t5.lm_logits(h), point], -1)
 
     def __call__(
         self,
@@ -274,9 +399,9 @@ class Summarizer(nnx.Module):
         dec_mask: jax.Array | None = None,
         world: World | None = None,
     ) -> jax.Array:
-        """Teacher-forced logits [N, L, vocab] for decoder inputs dec_ids [N, L]."""
+        """Teacher-forced logits [N, L, vocab (+ K)] for decoder inputs dec_ids [N, L]."""
         enc, enc_mask = self.encode(symbols, lengths, mask, world)
-        return self.t5.decode(dec_ids, enc, enc_mask, dec_mask)
+        return self.logits(dec_ids, enc, enc_mask, dec_mask)
 
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Summarizer:
@@ -371,10 +496,25 @@ def summarize(
     world: World | None = None,
 ) -> jax.Array:
     """Greedy S_k (eq. 8): runs [N, S] (and the World) -> int32 tokens
-    [N, max_new_tokens + 1] (start token first)."""
+    [N, max_new_tokens + 1] (start token first; a pointer summarizer's pointers written
+    out as ``World.names``, the text cut at max_new_tokens)."""
     model = nnx.merge(graphdef, params)
     enc, enc_mask = model.encode(symbols, lengths, mask, world)
-    return greedy_decode(model.t5, enc, enc_mask, max_new_tokens)
+    c = model.t5.config
+    toks = greedy(
+        lambda buf: model.logits(buf, enc, enc_mask),
+        enc.shape[0],
+        max_new_tokens,
+        c.decoder_start_token_id,
+        c.pad_token_id,
+        c.eos_token_id,
+    )
+    if model.pointer is None:
+        return toks
+    if world is None or world.names is None:
+        raise ValueError("a cotrl.sum_pointer summarizer writes objects' names: pass World.names")
+    words = expand_pointers(toks[:, 1:], world.names, model.vocab, max_new_tokens)
+    return jnp.concatenate([toks[:, :1], words], axis=1)
 
 
 def summary_mask(tokens: jax.Array, eos_id: int = 1) -> jax.Array:
@@ -402,7 +542,8 @@ def to_batch(
 
     s, n, m = (fit(a).astype(np.int32) for a in runs)
     if world is not None:
-        world = World(np.asarray(world.ids, np.int32), np.asarray(world.feats, np.float32))
+        names = None if world.names is None else np.asarray(world.names, np.int32)
+        world = World(np.asarray(world.ids, np.int32), np.asarray(world.feats, np.float32), names)
     return SummaryBatch(
         s, n, m, np.asarray(targets, np.int32), np.asarray(target_mask, np.int32), world
     )
@@ -457,14 +598,17 @@ def episode_world(
     end: np.ndarray,
     scenes: Sequence[Sequence[Any]],
     on_table: np.ndarray,
+    tok: Any = None,
 ) -> World:
     """Host side: the ``World`` of recorded windows: episodes ``rows`` [M] of arrays in the
     ``svm_jax.data.demos`` format (per-step ``boxes``, ``box_mask``, ``poses``,
     ``hand_poses``), observed at steps ``start`` and ``end`` [M] (a window's first
-    observation and its last); ``scenes`` [M] and ``on_table`` [M, K] are those episodes'."""
+    observation and its last); ``scenes`` [M] and ``on_table`` [M, K] are those episodes';
+    with ``tok``, the objects' ``object_names`` too."""
     ids = object_ids(scenes, on_table)
     at = lambda t: _Seen(*(data[f][rows, t] for f in _Seen._fields))  # noqa: E731
-    return World(ids, np.asarray(world_features(at(start), at(end)), np.float32))
+    names = None if tok is None else object_names(scenes, on_table, tok)
+    return World(ids, np.asarray(world_features(at(start), at(end)), np.float32), names)
 
 
 def demo_pairs(path: str, deadband: float = 0.1) -> tuple[tuple[np.ndarray, ...], list[str]]:

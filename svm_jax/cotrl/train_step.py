@@ -47,7 +47,7 @@ class TrainState(NamedTuple):
 class Frozen(NamedTuple):
     """Frozen inputs: text tables [N_bank, ...], the summarizer / phi parameters and, for
     a ``cotrl.sum_world`` summarizer, each bank entry's objects [N_bank, K, 3]
-    (``object_table``)."""
+    (``object_table``; with the objects' names, [N_bank, K, 3 + NAME_LEN])."""
 
     text_tokens: jax.Array
     text_mask: jax.Array
@@ -57,18 +57,26 @@ class Frozen(NamedTuple):
     objects: jax.Array | None = None
 
 
-def object_table(bank: Any) -> jax.Array:
-    """int32 [N_bank, K, 3]: ``summarizer.object_ids`` of a task bank's scenes."""
-    from svm_jax.cotrl.summarizer import object_ids
+def object_table(bank: Any, tok: Any = None) -> jax.Array:
+    """int32 [N_bank, K, 3]: ``summarizer.object_ids`` of a task bank's scenes; with
+    ``tok``, [N_bank, K, 3 + NAME_LEN]: their ``summarizer.object_names`` follow."""
+    from svm_jax.cotrl.summarizer import object_ids, object_names
 
-    return jnp.asarray(object_ids(bank.scenes, bank.on_table))
+    ids = object_ids(bank.scenes, bank.on_table)
+    if tok is not None:
+        ids = np.concatenate([ids, object_names(bank.scenes, bank.on_table, tok)], -1)
+    return jnp.asarray(ids)
 
 
-def make_frozen(table: Any, bank: Any, sum_params: nnx.State, phi_params: nnx.State) -> Frozen:
+def make_frozen(
+    table: Any, bank: Any, sum_params: nnx.State, phi_params: nnx.State, tok: Any = None
+) -> Frozen:
     """The Frozen inputs of a task bank: ``table`` its instruction tables (tokens, mask,
-    goal: ``agent.Instructions`` or ``frozen_tables``' tuple), its ``object_table``."""
+    goal: ``agent.Instructions`` or ``frozen_tables``' tuple), its ``object_table`` (with
+    the objects' names when ``tok`` is given: a ``cotrl.sum_pointer`` summarizer needs
+    them)."""
     tokens, mask, goal = table
-    return Frozen(tokens, mask, goal, sum_params, phi_params, object_table(bank))
+    return Frozen(tokens, mask, goal, sum_params, phi_params, object_table(bank, tok))
 
 
 def frozen_tables(

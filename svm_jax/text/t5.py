@@ -379,6 +379,28 @@ class T5ForConditionalGeneration(nnx.Module):
         """Masked mean of the encoder states: [N, d_model]."""
         return masked_mean(self.encode(ids, mask), mask)
 
+    def decoder_states(
+        self,
+        x: jax.Array,
+        enc: jax.Array,
+        enc_mask: jax.Array | None = None,
+        dec_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """Decoder input embeddings x [N, T, d_model] -> final states [N, T, d_model] (scaled
+        as the lm_head reads them), for decoders whose inputs are not all vocabulary ids."""
+        h = self.decoder(x, dec_mask, enc, enc_mask)
+        if self.config.scale_decoder_outputs:
+            h = h * (self.config.d_model**-0.5)
+        return h
+
+    def lm_logits(self, h: jax.Array) -> jax.Array:
+        """``decoder_states`` [N, T, d_model] -> logits [N, T, vocab] (float32)."""
+        if self.config.tie_word_embeddings:
+            logits = jnp.einsum("ntd,vd->ntv", h, self.shared.embedding[...].astype(h.dtype))
+        else:
+            logits = self.lm_head(h)
+        return logits.astype(jnp.float32)
+
     def decode(
         self,
         dec_ids: jax.Array,
@@ -390,14 +412,7 @@ class T5ForConditionalGeneration(nnx.Module):
 
         ``enc`` may come from any encoder of width d_model (the trajectory summarizer's).
         """
-        h = self.decoder(self.shared(dec_ids), dec_mask, enc, enc_mask)
-        if self.config.scale_decoder_outputs:
-            h = h * (self.config.d_model**-0.5)
-        if self.config.tie_word_embeddings:
-            logits = jnp.einsum("ntd,vd->ntv", h, self.shared.embedding[...].astype(h.dtype))
-        else:
-            logits = self.lm_head(h)
-        return logits.astype(jnp.float32)
+        return self.lm_logits(self.decoder_states(self.shared(dec_ids), enc, enc_mask, dec_mask))
 
     def __call__(
         self,
@@ -431,17 +446,32 @@ def greedy_decode(
       int32 [N, T + 1]: decoder_start_token_id, then the generated tokens.
     """
     cfg = model.config
-    n = enc.shape[0]
-    buf = jnp.full((n, max_new_tokens + 1), cfg.pad_token_id, jnp.int32)
-    buf = buf.at[:, 0].set(cfg.decoder_start_token_id)
+    return greedy(
+        lambda buf: model.decode(buf, enc, enc_mask),
+        enc.shape[0],
+        max_new_tokens,
+        cfg.decoder_start_token_id,
+        cfg.pad_token_id,
+        cfg.eos_token_id,
+    )
+
+
+def greedy(
+    logits_fn: Any, n: int, max_new_tokens: int, start_id: int, pad_id: int, eos_id: int
+) -> jax.Array:
+    """``greedy_decode``'s loop for any decoder: logits_fn(buf [N, T] int32) -> logits
+    [N, T, V] (causal); returns int32 [N, T + 1], start_id then the argmax tokens, pad_id
+    after a row's eos_id."""
+    buf = jnp.full((n, max_new_tokens + 1), pad_id, jnp.int32)
+    buf = buf.at[:, 0].set(start_id)
 
     def step(t, carry):
         buf, done = carry
-        logits = model.decode(buf[:, :-1], enc, enc_mask)
+        logits = logits_fn(buf[:, :-1])
         last = jax.lax.dynamic_index_in_dim(logits, t, axis=1, keepdims=False)
-        nxt = jnp.where(done, cfg.pad_token_id, jnp.argmax(last, axis=-1).astype(jnp.int32))
+        nxt = jnp.where(done, pad_id, jnp.argmax(last, axis=-1).astype(jnp.int32))
         buf = jax.lax.dynamic_update_index_in_dim(buf, nxt[:, None], t + 1, axis=1)
-        return buf, done | (nxt == cfg.eos_token_id)
+        return buf, done | (nxt == eos_id)
 
     buf, _ = jax.lax.fori_loop(0, max_new_tokens, step, (buf, jnp.zeros((n,), bool)))
     return buf
