@@ -302,6 +302,10 @@ class CotrlConfig:
     """The summarizer's decoder names an object by pointing at its token (written out as
     the object's name), instead of spelling its colour, shape and size from the
     vocabulary (needs ``sum_world``)."""
+    sum_done_head: bool = False
+    """The summarizer decides from the objects' features alone (not the symbols) whether
+    the trajectory did its task, and writes its text in that mode: the task's description
+    or the motion (needs ``sum_world``)."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3

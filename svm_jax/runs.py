@@ -79,8 +79,9 @@ def load_summarizer(run_root: Path, cfg: Config):
     except CheckpointError as e:
         raise TrainingError(
             f"{run_root}/ckpt/summarizer: its parameters do not fit this summarizer (another "
-            f"config, e.g. cotrl.sum_world={cfg.cotrl.sum_world} against a checkpoint of the "
-            f"other kind; a run from before sum_world read symbols only): {str(e)[:300]}"
+            f"config, e.g. cotrl.sum_world={cfg.cotrl.sum_world} or cotrl.sum_pointer="
+            f"{cfg.cotrl.sum_pointer} against a checkpoint of the other kind; a run from "
+            f"before sum_world read symbols only): {str(e)[:300]}"
         ) from None
     return g, state["params"]
 

@@ -387,7 +387,8 @@ def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: A
     if pointer:  # each object's name becomes one pointer token
         ids_t = sm.pointer_targets(ids_t, w.names, cfg.text.vocab_size)
         mask_t = (ids_t != tok.pad_token_id).astype(mask_t.dtype)
-    return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w)
+    done = np.tile(success > 0, len(copies))  # the pairs whose target is a description
+    return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w, done)
 
 
 def recolor(scenes: list[tuple], rng: np.random.Generator) -> list[tuple]:

@@ -457,3 +457,33 @@ def test_summarizer_pairs_carry_recoloured_copies_of_each_world(expert_demo_dir,
     np.testing.assert_array_equal(
         np.asarray(data.symbols).reshape(3, m, -1)[2], np.asarray(data.symbols)[:m]
     )
+
+
+def test_pointer_summarizer_pairs_point_at_the_named_objects(expert_demo_dir, tmp_path):
+    """cotrl.sum_pointer: each pair's target is the vocabulary target with every object's
+    name replaced by one pointer token; written back out, it is the same text."""
+    import dataclasses
+
+    import jax
+
+    from svm_jax.cotrl import summarizer as sm
+    from svm_jax.data import demos
+    from svm_jax.env import language
+    from svm_jax.text import train_tokenizer
+
+    cfg = config_lib.get_preset("tiny")
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sum_recolor=1))
+    ptr = dataclasses.replace(cfg, cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=True))
+    tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
+    d, meta = demos.load(expert_demo_dir)
+    plain, pointed = (
+        train.summarizer_data(cfg, d, meta, tok),
+        train.summarizer_data(ptr, d, meta, tok),
+    )
+    v = cfg.text.vocab_size
+    t = np.asarray(pointed.targets)
+    full = t[: len(d["success"])][d["success"] > 0]  # whole successful episodes: described
+    assert len(full) and ((full >= v).sum(1) >= 2).all()  # a description names 2+ objects
+    assert ((t < v + cfg.env.max_objects) & (np.asarray(pointed.target_mask) == (t != 0))).all()
+    back = jax.device_get(sm.expand_pointers(t, pointed.world.names, v, t.shape[1]))
+    np.testing.assert_array_equal(back, np.asarray(plain.targets))
