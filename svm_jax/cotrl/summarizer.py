@@ -23,6 +23,14 @@ trajectory's first and last observation (its image box, its pose relative to eve
 other object and to the hand, and how those changed). The decoder cross-attends to
 runs and objects together.
 
+Two options make that reading generalise past the layouts it was trained on (the tiny
+preset's 128 demonstrations; ``experiments/summarizer_fit.py`` measures it on held-out
+ones). ``cotrl.sum_pointer``: the decoder names an object by pointing at its token, and
+the pointer is written out as the object's name (``object_names``, ``expand_pointers``),
+so it copies names instead of spelling them from memory. ``cotrl.sum_done_head``: whether
+the trajectory did its task (description or motion) is decided from the objects'
+features alone, by a small head trained beside eq. 9, and the decoder writes in that mode.
+
 Training (eq. 9) is teacher-forced cross-entropy on (demonstration symbols,
 description) pairs; ``demo_pairs`` builds them from a demonstration directory:
 ``language.description(spec, scene)`` for successful episodes,
@@ -84,8 +92,9 @@ COLORS = SEEN_COLORS + UNSEEN_COLORS
 SHAPES = SEEN_SHAPES + UNSEEN_SHAPES
 WORLD_SCALE = 10.0
 """Metres -> feature units in ``world_features`` (objects lie within ~0.4 m)."""
-MOVED = 0.01
-"""Least shift of a box's centre (image widths) for ``world_features`` to name a mover."""
+MOVED_M = 0.003
+"""Least mean change (metres) of an object's pose relative to the others for
+``world_features`` to name it the mover."""
 
 
 NAME_LEN = 8
@@ -191,9 +200,9 @@ def world_features(start: Any, end: Any) -> jax.Array:
     (``tabletop.Obs`` fields): its box at the end and the box's change, its pose
     relative to every other object at the end and that pose's change, its pose relative
     to the hand at the end (metres x ``WORLD_SCALE``), and the trajectory's roles read
-    off that geometry: how far its box's centre moved, whether it moved most (the
-    "mover", when any moved by ``MOVED``), whether it ends nearest the mover, and its
-    distance to the mover at the end. Zero where the object is not seen at the end. ``start``'s
+    off that geometry: how far its box's centre moved, whether it is the "mover" (its
+    pose relative to the others changed most on average, by at least ``MOVED_M``),
+    whether it ends nearest the mover, and its distance to the mover at the end. Zero where the object is not seen at the end. ``start``'s
     leading axes broadcast against ``end``'s (one start, K candidate ends)."""
     k = end.boxes.shape[-2]
     mask = end.box_mask
@@ -201,8 +210,14 @@ def world_features(start: Any, end: Any) -> jax.Array:
     poses_e, poses_s = WORLD_SCALE * rows(end), WORLD_SCALE * rows(start)
     centre = lambda b: 0.5 * (b[..., :2] + b[..., 2:])  # noqa: E731
     shift = jnp.linalg.norm(centre(end.boxes) - centre(start.boxes), axis=-1) * mask
-    moved = jnp.max(shift, -1, keepdims=True) > MOVED
-    mover = jax.nn.one_hot(jnp.argmax(shift, -1), k, dtype=shift.dtype) * moved
+    # the mover: the object whose pose relative to the others changed most on average
+    # (an object it pushed changed against the mover alone; a box also shifts when the
+    # arm hides part of it)
+    change = jnp.linalg.norm(end.poses[..., :3] - start.poses[..., :3], axis=-1)
+    pair = mask[..., :, None] * mask[..., None, :] * (1.0 - jnp.eye(k, dtype=mask.dtype))
+    moving = jnp.sum(change * pair, -1) / jnp.maximum(jnp.sum(pair, -1), 1.0)
+    moved = jnp.max(moving, -1, keepdims=True) > MOVED_M
+    mover = jax.nn.one_hot(jnp.argmax(moving, -1), k, dtype=shift.dtype) * moved
     # poses[m, j, :3]: object j relative to object m; the mover's row gives every distance
     rel = jnp.einsum("...m,...mjd->...jd", mover, end.poses[..., :3])
     dist = WORLD_SCALE * jnp.linalg.norm(rel, axis=-1)
