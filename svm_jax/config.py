@@ -298,14 +298,12 @@ class CotrlConfig:
     sum_world: bool = True
     """The summarizer also reads one token per object (identity, and where it was and ended
     up: ``summarizer.World``); False: the paper's symbols only, which cannot name objects."""
-    sum_pointer: bool = False
+    sum_pointer: bool = True
     """The summarizer's decoder names an object by pointing at its token (written out as
-    the object's name), instead of spelling its colour, shape and size from the
-    vocabulary (needs ``sum_world``)."""
-    sum_done_head: bool = False
-    """The summarizer decides from the objects' features alone (not the symbols) whether
-    the trajectory did its task, and writes its text in that mode: the task's description
-    or the motion (needs ``sum_world``)."""
+    the object's name) instead of spelling its colour, shape and size (with
+    ``sum_world``; a symbols-only summarizer spells). On the tiny run's held-out
+    demonstrations its summary is its target 56 % of the time against 38 %
+    (``summarizer_fit_tiny_pointer.md``)."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3

@@ -369,7 +369,7 @@ def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: A
     world = cfg.cotrl.sum_world
     feats = sm.episode_world(data, rows, start, last, scenes, on_table).feats if world else None
     copies = [scenes] + [recolor(scenes, rng) for _ in range(cfg.train.sum_recolor if world else 0)]
-    pointer = cfg.cotrl.sum_pointer
+    pointer = sm.points(cfg)
     runs, texts, ids, names = None, [], [], []
     for sc in copies:  # the copies share the actions: quantized once
         runs, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband, runs)
@@ -387,8 +387,7 @@ def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: A
     if pointer:  # each object's name becomes one pointer token
         ids_t = sm.pointer_targets(ids_t, w.names, cfg.text.vocab_size)
         mask_t = (ids_t != tok.pad_token_id).astype(mask_t.dtype)
-    done = np.tile(success > 0, len(copies))  # the pairs whose target is a description
-    return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w, done)
+    return sm.to_batch(allruns, ids_t, mask_t, cfg.cotrl.sum_max_runs, w)
 
 
 def recolor(scenes: list[tuple], rng: np.random.Generator) -> list[tuple]:

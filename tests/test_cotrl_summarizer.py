@@ -21,6 +21,8 @@ from svm_jax.text import encode, train_tokenizer
 
 CFG = Config()
 SYMBOLS_ONLY = dataclasses.replace(CFG, cotrl=dataclasses.replace(CFG.cotrl, sum_world=False))
+SPELLING = dataclasses.replace(CFG, cotrl=dataclasses.replace(CFG.cotrl, sum_pointer=False))
+"""A world summarizer whose decoder spells names from the vocabulary (no pointers)."""
 TEXT_LEN = 24
 
 
@@ -178,7 +180,7 @@ def test_world_tokens_name_the_object_that_moved(tok):
                      np.asarray(sm.world_features(_seen(pos0, on), _seen(pos1, on))))  # fmt: skip
     ids, mask = encode(tok, texts, TEXT_LEN)
     data = sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world)
-    model, hist = sm.train_summarizer(sm.build(CFG, fast_rngs(0)), data, steps=150,
+    model, hist = sm.train_summarizer(sm.build(SPELLING, fast_rngs(0)), data, steps=150,
                                       batch_size=16, lr=5e-3)  # fmt: skip
     g, p = nnx.split(model)
     out = jax.jit(sm.summarize, static_argnums=(0, 5))(
@@ -206,14 +208,9 @@ def test_a_symbols_only_checkpoint_is_refused_by_a_world_summarizer(tmp_path):
         load_summarizer(tmp_path, CFG)
 
 
-POINTER = dataclasses.replace(CFG, cotrl=dataclasses.replace(CFG.cotrl, sum_pointer=True))
-
-
-def _moved_object_pairs(n: int, seed: int, tok, names: bool = False, push: bool = False):
+def _moved_object_pairs(n: int, seed: int, tok, names: bool = False):
     """n scenes of 3 distinct objects; one is lifted after the same motion; the text
-    names it as ``language.refer`` does -> (SummaryBatch, texts). ``push``: in half the
-    scenes it ends beside the next object instead, and the text is the push's description
-    (SummaryBatch.done 1)."""
+    names it as ``language.refer`` does -> (SummaryBatch, texts)."""
     k = CFG.env.max_objects
     rng = np.random.default_rng(seed)
     colors, shapes = ("red", "blue", "green", "yellow"), ("cube", "can", "mug", "bowl")
@@ -227,21 +224,12 @@ def _moved_object_pairs(n: int, seed: int, tok, names: bool = False, push: bool 
     moved = rng.integers(0, 3, n)
     pos1 = pos0.copy()
     pos1[np.arange(n), moved, 2] += 0.1  # the one lifted
-    done = (rng.uniform(size=n) < 0.5) if push else np.zeros(n, bool)
-    other = (moved + 1) % 3
-    beside = pos0[np.arange(n), other] + np.asarray([0.04, 0.0, 0.0])
-    pos1[done, moved[done]] = beside[done]
     scenes, texts = [], []
     combos = [(c, s) for c in colors for s in shapes]
     for i in range(n):
         pick = rng.choice(len(combos), 3, replace=False)
         scenes.append(tuple(ObjectDesc(*combos[j]) for j in pick))
-        if done[i]:
-            spec = TaskSpec("push", (int(moved[i]), int(other[i])))
-            texts.append(language.description(spec, scenes[-1]))
-        else:
-            obj = language.refer(int(moved[i]), scenes[-1])
-            texts.append(language.describe_motion(seq, obj=obj))
+        texts.append(language.describe_motion(seq, obj=language.refer(int(moved[i]), scenes[-1])))
     world = sm.World(sm.object_ids(scenes, on),
                      np.asarray(sm.world_features(_seen(pos0, on), _seen(pos1, on))),
                      sm.object_names(scenes, on, tok) if names else None)  # fmt: skip
@@ -249,7 +237,7 @@ def _moved_object_pairs(n: int, seed: int, tok, names: bool = False, push: bool 
     if names:
         ids = sm.pointer_targets(ids, world.names, CFG.text.vocab_size)
         mask = (ids != 0).astype(mask.dtype)
-    return sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world, done), texts
+    return sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world), texts
 
 
 def test_pointer_targets_round_trip_through_expand_pointers(tok):
@@ -284,7 +272,7 @@ def test_pointer_summarizer_names_the_moved_object_in_new_scenes(tok):
     seen (the names are copied from the object tokens, not spelled from memory)."""
     train, _ = _moved_object_pairs(48, seed=0, tok=tok, names=True)
     test, want = _moved_object_pairs(32, seed=1, tok=tok, names=True)
-    model, hist = sm.train_summarizer(sm.build(POINTER, fast_rngs(0)), train, steps=150,
+    model, hist = sm.train_summarizer(sm.build(CFG, fast_rngs(0)), train, steps=150,
                                       batch_size=16, lr=5e-3)  # fmt: skip
     g, p = nnx.split(model)
     out = jax.jit(sm.summarize, static_argnums=(0, 5))(
@@ -299,28 +287,3 @@ def test_pointer_summarizer_names_the_moved_object_in_new_scenes(tok):
     with pytest.raises(ValueError, match="World.names"):
         sm.summarize(g, p, test.symbols, test.lengths, test.mask, TEXT_LEN,
                      test.world._replace(names=None))  # fmt: skip
-
-
-def test_done_head_tells_the_outcome_from_the_world_in_new_scenes(tok):
-    """The same symbols in every pair; the task was done where the moved object ended
-    beside another. A pointer + done-head summarizer trained on 64 scenes writes the
-    push's description exactly there, in 32 scenes it has not seen."""
-    cfg = dataclasses.replace(POINTER, cotrl=dataclasses.replace(POINTER.cotrl, sum_done_head=True))
-    train, _ = _moved_object_pairs(64, seed=0, tok=tok, names=True, push=True)
-    test, want = _moved_object_pairs(32, seed=1, tok=tok, names=True, push=True)
-    model, hist = sm.train_summarizer(sm.build(cfg, fast_rngs(0)), train, steps=200,
-                                      batch_size=16, lr=5e-3)  # fmt: skip
-    g, p = nnx.split(model)
-    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
-        g, p, test.symbols, test.lengths, test.mask, TEXT_LEN, test.world
-    )
-    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
-    want = tok.batch_decode(encode(tok, want, TEXT_LEN)[0], skip_special_tokens=True)
-    said = np.asarray([d.startswith("pushed") for d in decoded])
-    exact = sum(d == t for d, t in zip(decoded, want, strict=True))
-    print(f"done head: {exact}/32 exact, says done on {said[test.done > 0].mean():.2f} of done "
-          f"and {said[test.done == 0].mean():.2f} of the others; done accuracy "
-          f"{hist[-1]['done_accuracy']:.2f}")  # fmt: skip
-    assert 8 <= test.done.sum() <= 24 and exact >= 0.75 * 32
-    with pytest.raises(ValueError, match="SummaryBatch.done"):
-        sm.loss_fn(model, train._replace(done=None))

@@ -400,7 +400,9 @@ def test_summarizer_prefix_pairs_stop_before_the_end(expert_demo_dir, tmp_path):
 
     cfg = config_lib.get_preset("tiny")
     cfg = dataclasses.replace(
-        cfg, train=dataclasses.replace(cfg.train, sum_recolor=0, sum_prefixes=3)
+        cfg,
+        train=dataclasses.replace(cfg.train, sum_recolor=0, sum_prefixes=3),
+        cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=False),  # targets spelled out
     )
     tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
     d, meta = demos.load(expert_demo_dir)
@@ -429,7 +431,11 @@ def test_summarizer_pairs_carry_recoloured_copies_of_each_world(expert_demo_dir,
     from svm_jax.text import train_tokenizer
 
     cfg = config_lib.get_preset("tiny")
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sum_recolor=2))
+    cfg = dataclasses.replace(  # targets spelled out (no pointers), to compare words
+        cfg,
+        train=dataclasses.replace(cfg.train, sum_recolor=2),
+        cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=False),
+    )
     tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
     data = train.summarizer_data(cfg, *demos.load(expert_demo_dir), tok)
     m = data.symbols.shape[0] // 3  # the pairs of one copy: 4 episodes and 16 windows
@@ -472,8 +478,9 @@ def test_pointer_summarizer_pairs_point_at_the_named_objects(expert_demo_dir, tm
     from svm_jax.text import train_tokenizer
 
     cfg = config_lib.get_preset("tiny")
-    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sum_recolor=1))
-    ptr = dataclasses.replace(cfg, cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=True))
+    ptr = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, sum_recolor=1))
+    cfg = dataclasses.replace(ptr, cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=False))
+    assert ptr.cotrl.sum_pointer  # the default
     tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
     d, meta = demos.load(expert_demo_dir)
     plain, pointed = (

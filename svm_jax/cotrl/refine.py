@@ -73,7 +73,8 @@ def candidate_world(cfg: Config, objects: Any, index: jax.Array, start: Any, end
     if objects is None:
         raise ValueError("cotrl.sum_world: no object table (Frozen.objects is None; "
                          "build it with train_step.object_table(bank))")  # fmt: skip
-    if cfg.cotrl.sum_pointer and objects.shape[-1] == 3:
+    pointer = summarizer.points(cfg)
+    if pointer and objects.shape[-1] == 3:
         raise ValueError("cotrl.sum_pointer: the object table has no names "
                          "(build it with train_step.object_table(bank, tok))")  # fmt: skip
     k = end.boxes.shape[len(index.shape)]
@@ -82,7 +83,7 @@ def candidate_world(cfg: Config, objects: Any, index: jax.Array, start: Any, end
     start = jax.tree.map(lambda a: jnp.expand_dims(a, len(index.shape)), start)
     feats = summarizer.world_features(start, end)
     flat = lambda a: a.reshape(-1, *a.shape[len(index.shape) + 1 :])  # noqa: E731
-    names = flat(table[..., 3:]) if cfg.cotrl.sum_pointer else None
+    names = flat(table[..., 3:]) if pointer else None
     return summarizer.World(flat(table[..., :3]), flat(feats), names)
 
 

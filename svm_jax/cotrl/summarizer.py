@@ -23,13 +23,10 @@ trajectory's first and last observation (its image box, its pose relative to eve
 other object and to the hand, and how those changed). The decoder cross-attends to
 runs and objects together.
 
-Two options make that reading generalise past the layouts it was trained on (the tiny
-preset's 128 demonstrations; ``experiments/summarizer_fit.py`` measures it on held-out
-ones). ``cotrl.sum_pointer``: the decoder names an object by pointing at its token, and
-the pointer is written out as the object's name (``object_names``, ``expand_pointers``),
-so it copies names instead of spelling them from memory. ``cotrl.sum_done_head``: whether
-the trajectory did its task (description or motion) is decided from the objects'
-features alone, by a small head trained beside eq. 9, and the decoder writes in that mode.
+Pointing (``cotrl.sum_pointer``, on by default): the decoder names an object by pointing
+at its token, and the pointer is written out as the object's name (``object_names``,
+``expand_pointers``), so it copies names instead of spelling them from the layouts it was
+trained on (``experiments/summarizer_fit.py`` measures that on held-out demonstrations).
 
 Training (eq. 9) is teacher-forced cross-entropy on (demonstration symbols,
 description) pairs; ``demo_pairs`` builds them from a demonstration directory:
@@ -75,9 +72,7 @@ class World(NamedTuple):
 
 class SummaryBatch(NamedTuple):
     """Paired data: symbols, lengths, mask [N, S] (runs); targets, target_mask [N, L]
-    (tokens); world: the trajectories' ``World`` (None without ``cotrl.sum_world``);
-    done [N] 1.0 where the target is the task's description (what a
-    ``cotrl.sum_done_head`` summarizer learns to tell from the world)."""
+    (tokens); world: the trajectories' ``World`` (None without ``cotrl.sum_world``)."""
 
     symbols: jax.Array
     lengths: jax.Array
@@ -85,7 +80,6 @@ class SummaryBatch(NamedTuple):
     targets: jax.Array
     target_mask: jax.Array
     world: World | None = None
-    done: jax.Array | None = None
 
 
 COLORS = SEEN_COLORS + UNSEEN_COLORS
@@ -99,6 +93,12 @@ MOVED_M = 0.003
 
 NAME_LEN = 8
 """Token slots of one object's referring expression in ``World.names``."""
+
+
+def points(cfg: Config) -> bool:
+    """Whether cfg's summarizer names objects by pointing (``cotrl.sum_pointer``; only a
+    summarizer that reads the world, ``cotrl.sum_world``, has object tokens to point at)."""
+    return cfg.cotrl.sum_pointer and cfg.cotrl.sum_world
 
 
 def world_dim(k: int) -> int:
@@ -347,8 +347,6 @@ class Summarizer(nnx.Module):
 
     def __init__(self, cfg: Config, *, rngs: nnx.Rngs):
         c = cfg.cotrl
-        if c.sum_pointer and not c.sum_world:
-            raise ValueError("cotrl.sum_pointer points at object tokens: it needs cotrl.sum_world")
         self.t5 = build_seq2seq(text_config(cfg), rngs=rngs)
         d_out = self.t5.config.d_model
         self.encoder = SymbolEncoder(
@@ -367,20 +365,7 @@ class Summarizer(nnx.Module):
                 query=nnx.Linear(d_out, d_out, rngs=rngs),
                 embed=nnx.Linear(d_out, d_out, rngs=rngs),
             )
-            if c.sum_pointer
-            else None
-        )
-        if c.sum_done_head and not c.sum_world:
-            raise ValueError("cotrl.sum_done_head reads the objects: it needs cotrl.sum_world")
-        f, d = world_dim(cfg.env.max_objects), c.sum_d_model
-        self.done_head = (
-            nnx.Dict(
-                ln=nnx.LayerNorm(f, rngs=rngs),
-                hidden=nnx.Linear(f, d, rngs=rngs),
-                out=nnx.Linear(d, 1, rngs=rngs),
-                mode=nnx.Embed(2, d_out, embedding_init=nnx.initializers.normal(1.0), rngs=rngs),
-            )
-            if c.sum_done_head
+            if points(cfg)
             else None
         )
 
@@ -398,45 +383,25 @@ class Summarizer(nnx.Module):
         symbols, lengths, mask = symbols[:, :m], lengths[:, :m], mask[:, :m]
         return self.encoder(symbols, lengths, mask, world)
 
-    def done_logit(self, world: World) -> jax.Array:
-        """[N]: the logit that the trajectory did its task, from the objects' features
-        alone (each object's evidence, the most telling one taken): not from the symbols,
-        whose length and rhythm a small training set lets stand in for success."""
-        w = self.done_head
-        h = jax.nn.gelu(w["hidden"](w["ln"](world.feats)))
-        per = w["out"](h)[..., 0]
-        return jnp.max(jnp.where(world.ids[..., 0] > 0, per, -1e9), axis=-1)
-
     def logits(
         self,
         dec_ids: jax.Array,
         enc: jax.Array,
         enc_mask: jax.Array,
         dec_mask: jax.Array | None = None,
-        done: jax.Array | None = None,
     ) -> jax.Array:
-        """Decoder inputs [N, L] -> logits [N, L, vocab (+ K pointers)] (float32); ``done``
-        [N] 0/1: the mode a ``cotrl.sum_done_head`` summarizer writes in (added to the
-        start token's input)."""
+        """Decoder inputs [N, L] -> logits [N, L, vocab (+ K pointers)] (float32)."""
         t5 = self.t5
-        if self.pointer is None and self.done_head is None:
+        if self.pointer is None:
             return t5.decode(dec_ids, enc, enc_mask, dec_mask)
         k, vocab = self.objects, self.vocab
         obj, obj_mask = enc[:, -k:], enc_mask[:, -k:]
         ptr = dec_ids >= vocab
         x = t5.shared(jnp.where(ptr, 0, dec_ids))
-        if self.pointer is not None:
-            slot = jnp.clip(dec_ids - vocab, 0, k - 1)
-            xo = self.pointer["embed"](jnp.take_along_axis(obj, slot[..., None], axis=1))
-            x = jnp.where(ptr[..., None], xo.astype(x.dtype), x)
-        if self.done_head is not None:
-            if done is None:
-                raise ValueError("a cotrl.sum_done_head summarizer writes in a mode: pass done")
-            mode = self.done_head["mode"](done.astype(jnp.int32)).astype(x.dtype)
-            x = x.at[:, 0].add(mode)
-        h = t5.decoder_states(x, enc, enc_mask, dec_mask)
-        if self.pointer is None:
-            return t5.lm_logits(h)
+        slot = jnp.clip(dec_ids - vocab, 0, k - 1)
+        xo = self.pointer["embed"](jnp.take_along_axis(obj, slot[..., None], axis=1))
+        h = t5.decoder_states(jnp.where(ptr[..., None], xo.astype(x.dtype), x), enc, enc_mask,
+                              dec_mask)  # fmt: skip
         point = jnp.einsum("ntd,nkd->ntk", self.pointer["query"](h), obj) * obj.shape[-1] ** -0.5
         point = jnp.where(obj_mask[:, None, :] > 0, point.astype(jnp.float32), -1e9)
         return jnp.concatenate([t5.lm_logits(h), point], -1)
@@ -449,12 +414,10 @@ class Summarizer(nnx.Module):
         dec_ids: jax.Array,
         dec_mask: jax.Array | None = None,
         world: World | None = None,
-        done: jax.Array | None = None,
     ) -> jax.Array:
-        """Teacher-forced logits [N, L, vocab (+ K)] for decoder inputs dec_ids [N, L]
-        (``done``: the mode, for a ``cotrl.sum_done_head`` summarizer)."""
+        """Teacher-forced logits [N, L, vocab (+ K)] for decoder inputs dec_ids [N, L]."""
         enc, enc_mask = self.encode(symbols, lengths, mask, world)
-        return self.logits(dec_ids, enc, enc_mask, dec_mask, done)
+        return self.logits(dec_ids, enc, enc_mask, dec_mask)
 
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Summarizer:
@@ -474,11 +437,7 @@ def loss_fn(model: Summarizer, batch: SummaryBatch) -> tuple[jax.Array, dict[str
     ``token_accuracy`` (teacher-forced argmax).
     """
     dec_in = shift_right(batch.targets, model.t5.config.decoder_start_token_id)
-    head = model.done_head is not None
-    if head and batch.done is None:
-        raise ValueError("a cotrl.sum_done_head summarizer trains on SummaryBatch.done")
-    logits = model(batch.symbols, batch.lengths, batch.mask, dec_in, world=batch.world,
-                   done=batch.done if head else None)  # fmt: skip
+    logits = model(batch.symbols, batch.lengths, batch.mask, dec_in, world=batch.world)
     nll = optax.softmax_cross_entropy_with_integer_labels(logits, batch.targets)
     w = batch.target_mask.astype(jnp.float32)
     loss = jnp.sum(nll * w) / jnp.maximum(jnp.sum(w), 1.0)
@@ -488,11 +447,6 @@ def loss_fn(model: Summarizer, batch: SummaryBatch) -> tuple[jax.Array, dict[str
         "nll_per_text": jnp.mean(jnp.sum(nll * w, axis=1)),
         "token_accuracy": acc,
     }
-    if head:  # teacher-forced mode above; the head learns it from the world
-        z = model.done_logit(batch.world)
-        bce = jnp.mean(optax.sigmoid_binary_cross_entropy(z, batch.done))
-        loss = loss + bce
-        metrics |= {"done_bce": bce, "done_accuracy": jnp.mean((z > 0) == (batch.done > 0.5))}
     return loss, metrics
 
 
@@ -563,9 +517,8 @@ def summarize(
     model = nnx.merge(graphdef, params)
     enc, enc_mask = model.encode(symbols, lengths, mask, world)
     c = model.t5.config
-    done = None if model.done_head is None else model.done_logit(world) > 0
     toks = greedy(
-        lambda buf: model.logits(buf, enc, enc_mask, done=done),
+        lambda buf: model.logits(buf, enc, enc_mask),
         enc.shape[0],
         max_new_tokens,
         c.decoder_start_token_id,
@@ -596,10 +549,8 @@ def to_batch(
     target_mask: np.ndarray,
     max_runs: int,
     world: World | None = None,
-    done: np.ndarray | None = None,
 ) -> SummaryBatch:
-    """Host arrays -> a SummaryBatch with runs cut / padded to max_runs slots (done [N]:
-    1 where the target is a description)."""
+    """Host arrays -> a SummaryBatch with runs cut / padded to max_runs slots."""
 
     def fit(a):
         a = np.asarray(a)[:, :max_runs]
@@ -609,9 +560,8 @@ def to_batch(
     if world is not None:
         names = None if world.names is None else np.asarray(world.names, np.int32)
         world = World(np.asarray(world.ids, np.int32), np.asarray(world.feats, np.float32), names)
-    done = None if done is None else np.asarray(done, np.float32)
     return SummaryBatch(
-        s, n, m, np.asarray(targets, np.int32), np.asarray(target_mask, np.int32), world, done
+        s, n, m, np.asarray(targets, np.int32), np.asarray(target_mask, np.int32), world
     )
 
 
