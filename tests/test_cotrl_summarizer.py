@@ -154,60 +154,6 @@ def test_world_features_and_object_ids_follow_the_scene():
                              [0, 0, 0]]]  # fmt: skip
 
 
-def test_world_tokens_name_the_object_that_moved(tok):
-    """The same symbols, different objects moved: only the world tokens can tell the texts
-    apart, so the summarizer must read them (a symbols-only one gets at most chance)."""
-    rng = np.random.default_rng(0)
-    n, k = 32, CFG.env.max_objects
-    colors, shapes = ("red", "blue", "green", "yellow"), ("cube", "can", "mug", "bowl")
-    seq = ["move-left"] * 4 + ["pick", "move-up", "move-up"]
-    sym = np.asarray([[q.ID[x] for x in seq]] * n, np.int32)
-    runs = jax.device_get(q.collapse(sym))
-    on = np.zeros((n, k))
-    on[:, :3] = 1  # noqa: E702
-    pos0 = np.zeros((n, k, 3))
-    pos0[:, :3, :2] = rng.uniform(0.0, 0.3, (n, 3, 2))
-    moved = rng.integers(0, 3, n)
-    pos1 = pos0.copy()
-    pos1[np.arange(n), moved, 2] += 0.1  # the one lifted
-    scenes, texts = [], []
-    for i in range(n):
-        objs = [ObjectDesc(str(rng.choice(colors)), str(rng.choice(shapes))) for _ in range(3)]
-        scenes.append(tuple(objs))
-        o = objs[moved[i]]
-        texts.append(language.describe_motion(seq, obj=f"the {o.color} {o.shape}"))
-    world = sm.World(sm.object_ids(scenes, on),
-                     np.asarray(sm.world_features(_seen(pos0, on), _seen(pos1, on))))  # fmt: skip
-    ids, mask = encode(tok, texts, TEXT_LEN)
-    data = sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world)
-    model, hist = sm.train_summarizer(sm.build(SPELLING, fast_rngs(0)), data, steps=150,
-                                      batch_size=16, lr=5e-3)  # fmt: skip
-    g, p = nnx.split(model)
-    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
-        g, p, data.symbols, data.lengths, data.mask, TEXT_LEN, data.world
-    )
-    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
-    want = tok.batch_decode(ids, skip_special_tokens=True)
-    exact = sum(d == t for d, t in zip(decoded, want, strict=True))
-    distinct = len(set(want))
-    print(f"world summarizer: {exact}/{n} exact over {distinct} distinct texts, loss "
-          f"{hist[0]['loss']:.2f} -> {hist[-1]['loss']:.3f}")  # fmt: skip
-    assert distinct >= 8 and exact >= 0.75 * n
-    with pytest.raises(ValueError, match="sum_world"):
-        sm.summarize(g, p, data.symbols, data.lengths, data.mask, TEXT_LEN)
-
-
-def test_a_symbols_only_checkpoint_is_refused_by_a_world_summarizer(tmp_path):
-    from svm_jax.checkpoint import PhaseCheckpoints
-    from svm_jax.runs import TrainingError, load_summarizer
-
-    model = sm.build(SYMBOLS_ONLY, fast_rngs(0))
-    PhaseCheckpoints(tmp_path / "ckpt" / "summarizer").save(1, {"params": nnx.state(model)}, {})
-    load_summarizer(tmp_path, SYMBOLS_ONLY)  # its own config restores
-    with pytest.raises(TrainingError, match="sum_world=True"):
-        load_summarizer(tmp_path, CFG)
-
-
 def _moved_object_pairs(n: int, seed: int, tok, names: bool = False):
     """n scenes of 3 distinct objects; one is lifted after the same motion; the text
     names it as ``language.refer`` does -> (SummaryBatch, texts)."""
@@ -238,6 +184,40 @@ def _moved_object_pairs(n: int, seed: int, tok, names: bool = False):
         ids = sm.pointer_targets(ids, world.names, CFG.text.vocab_size)
         mask = (ids != 0).astype(mask.dtype)
     return sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world), texts
+
+
+def test_world_tokens_name_the_object_that_moved(tok):
+    """The same symbols, different objects moved: only the world tokens can tell the texts
+    apart, so the summarizer must read them (a symbols-only one gets at most chance)."""
+    n = 32
+    data, _ = _moved_object_pairs(n, seed=0, tok=tok)
+    ids = data.targets
+    model, hist = sm.train_summarizer(sm.build(SPELLING, fast_rngs(0)), data, steps=150,
+                                      batch_size=16, lr=5e-3)  # fmt: skip
+    g, p = nnx.split(model)
+    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
+        g, p, data.symbols, data.lengths, data.mask, TEXT_LEN, data.world
+    )
+    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
+    want = tok.batch_decode(ids, skip_special_tokens=True)
+    exact = sum(d == t for d, t in zip(decoded, want, strict=True))
+    distinct = len(set(want))
+    print(f"world summarizer: {exact}/{n} exact over {distinct} distinct texts, loss "
+          f"{hist[0]['loss']:.2f} -> {hist[-1]['loss']:.3f}")  # fmt: skip
+    assert distinct >= 8 and exact >= 0.75 * n
+    with pytest.raises(ValueError, match="sum_world"):
+        sm.summarize(g, p, data.symbols, data.lengths, data.mask, TEXT_LEN)
+
+
+def test_a_symbols_only_checkpoint_is_refused_by_a_world_summarizer(tmp_path):
+    from svm_jax.checkpoint import PhaseCheckpoints
+    from svm_jax.runs import TrainingError, load_summarizer
+
+    model = sm.build(SYMBOLS_ONLY, fast_rngs(0))
+    PhaseCheckpoints(tmp_path / "ckpt" / "summarizer").save(1, {"params": nnx.state(model)}, {})
+    load_summarizer(tmp_path, SYMBOLS_ONLY)  # its own config restores
+    with pytest.raises(TrainingError, match="sum_world=True"):
+        load_summarizer(tmp_path, CFG)
 
 
 def test_pointer_targets_round_trip_through_expand_pointers(tok):
