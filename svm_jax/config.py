@@ -301,9 +301,8 @@ class CotrlConfig:
     sum_pointer: bool = True
     """The summarizer's decoder names an object by pointing at its token (written out as
     the object's name) instead of spelling its colour, shape and size (with
-    ``sum_world``; a symbols-only summarizer spells). On the tiny run's held-out
-    demonstrations its summary is its target 56 % of the time against 38 %
-    (``summarizer_fit_tiny_pointer.md``)."""
+    ``sum_world``; a symbols-only summarizer spells). Measured against spelling in
+    ``experiments/results/summarizer_fit_tiny_pointer.md``."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3

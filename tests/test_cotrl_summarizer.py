@@ -186,20 +186,25 @@ def _moved_object_pairs(n: int, seed: int, tok, names: bool = False):
     return sm.to_batch(runs, ids, mask, CFG.cotrl.sum_max_runs, world), texts
 
 
+def _fit_and_summarize(cfg: Config, train: sm.SummaryBatch, test: sm.SummaryBatch, tok):
+    """150 steps on ``train``, then greedy summaries of ``test`` -> (graphdef, params,
+    decoded texts, training history)."""
+    model, hist = sm.train_summarizer(sm.build(cfg, fast_rngs(0)), train, steps=150,
+                                      batch_size=16, lr=5e-3)  # fmt: skip
+    g, p = nnx.split(model)
+    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
+        g, p, test.symbols, test.lengths, test.mask, TEXT_LEN, test.world
+    )
+    return g, p, tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True), hist
+
+
 def test_world_tokens_name_the_object_that_moved(tok):
     """The same symbols, different objects moved: only the world tokens can tell the texts
     apart, so the summarizer must read them (a symbols-only one gets at most chance)."""
     n = 32
     data, _ = _moved_object_pairs(n, seed=0, tok=tok)
-    ids = data.targets
-    model, hist = sm.train_summarizer(sm.build(SPELLING, fast_rngs(0)), data, steps=150,
-                                      batch_size=16, lr=5e-3)  # fmt: skip
-    g, p = nnx.split(model)
-    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
-        g, p, data.symbols, data.lengths, data.mask, TEXT_LEN, data.world
-    )
-    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
-    want = tok.batch_decode(ids, skip_special_tokens=True)
+    g, p, decoded, hist = _fit_and_summarize(SPELLING, data, data, tok)
+    want = tok.batch_decode(data.targets, skip_special_tokens=True)
     exact = sum(d == t for d, t in zip(decoded, want, strict=True))
     distinct = len(set(want))
     print(f"world summarizer: {exact}/{n} exact over {distinct} distinct texts, loss "
@@ -252,13 +257,7 @@ def test_pointer_summarizer_names_the_moved_object_in_new_scenes(tok):
     seen (the names are copied from the object tokens, not spelled from memory)."""
     train, _ = _moved_object_pairs(48, seed=0, tok=tok, names=True)
     test, want = _moved_object_pairs(32, seed=1, tok=tok, names=True)
-    model, hist = sm.train_summarizer(sm.build(CFG, fast_rngs(0)), train, steps=150,
-                                      batch_size=16, lr=5e-3)  # fmt: skip
-    g, p = nnx.split(model)
-    out = jax.jit(sm.summarize, static_argnums=(0, 5))(
-        g, p, test.symbols, test.lengths, test.mask, TEXT_LEN, test.world
-    )
-    decoded = tok.batch_decode(np.asarray(out[:, 1:]), skip_special_tokens=True)
+    g, p, decoded, hist = _fit_and_summarize(CFG, train, test, tok)
     want = tok.batch_decode(encode(tok, want, TEXT_LEN)[0], skip_special_tokens=True)
     exact = sum(d == t for d, t in zip(decoded, want, strict=True))
     print(f"pointer summarizer: {exact}/32 new scenes exact, loss "
