@@ -14,7 +14,7 @@ stages on a trained run (its demonstrations, text stack and final policy):
   (``reward_validity.rollouts``), whole episodes as ``reward_validity`` scores them;
 * per set it reports how often the greedy summary is the summarizer's target text
   (``summarizer.demo_texts``: the task's description when the episode succeeded, its
-  motion otherwise), how often the summary is the task's description ("says done") on
+  motion or, with ``cotrl.sum_outcome``, what it did to the objects otherwise), how often the summary is the task's description ("says done") on
   successes and on failures, and the ROC-AUC of CLIPScore for success, of the summary
   and of the target text itself (the reward a summarizer that wrote its targets would
   give; phi's part alone).
@@ -69,6 +69,10 @@ class Episodes:
     def __init__(self, res: dict, specs: list, scenes: list, on_table, instructions: list, tok):
         self.res, self.specs, self.scenes, self.instructions = res, specs, scenes, instructions
         self.world = whole_world(res, scenes, on_table, tok)
+        n = len(res["success"])
+        last = np.maximum(res["valid"].sum(1).astype(int) - 1, 0)
+        self.moved = sm.moves(sm.seen(res, np.arange(n), np.zeros(n, int)),
+                              sm.seen(res, np.arange(n), last))  # fmt: skip
 
 
 def from_demos(data: dict, meta: dict, tok) -> Episodes:
@@ -94,8 +98,9 @@ def measure(cfg, text, embed, summarize, sp, ep: Episodes) -> dict[str, np.ndarr
     summ = [s.strip() for s in text.tok.batch_decode(ids * mask, skip_special_tokens=True)]
     acts = ep.res["executed"] * ep.res["valid"][..., None]
     ok = ep.res["success"]
+    moved = ep.moved if cfg.cotrl.sum_world and cfg.cotrl.sum_outcome else None
     _, target = sm.demo_texts(acts, ep.res["valid"], ok, ep.specs, ep.scenes,
-                              cfg.cotrl.quant_deadband)  # fmt: skip
+                              cfg.cotrl.quant_deadband, moved=moved)  # fmt: skip
     done = [language.description(s, sc) for s, sc in zip(ep.specs, ep.scenes, strict=True)]
 
     def phi(texts, length):

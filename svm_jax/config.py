@@ -303,6 +303,11 @@ class CotrlConfig:
     the object's name) instead of spelling its colour, shape and size (with
     ``sum_world``; a symbols-only summarizer spells). Measured against spelling in
     ``experiments/results/summarizer_fit_tiny_pointer.md``."""
+    sum_outcome: bool = True
+    """With ``sum_world``: the summarizer learns to say what a trajectory that did not
+    succeed did to the objects ("pushed A toward B" where the object that moved closed on
+    the one it ended nearest, ``summarizer.demo_texts``) instead of only its motion, so
+    its summary states the relation the trajectory ended in."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3

@@ -341,7 +341,8 @@ def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: A
     description where the window ends a successful episode) and ``train.sum_prefixes``
     prefixes of each episode that stop before its end (their motion). With ``cotrl.sum_world``
     each pair carries its objects and first and last observation (``summarizer.World``),
-    and ``train.sum_recolor`` recoloured copies."""
+    and ``train.sum_recolor`` recoloured copies; with ``cotrl.sum_outcome`` too, a pair that
+    did not succeed says what it did to the objects (``summarizer.demo_texts``' ``moved``)."""
     from svm_jax.cotrl import summarizer as sm
     from svm_jax.env.spec import ObjectDesc, spec_from_json
     from svm_jax.text import encode
@@ -368,11 +369,14 @@ def summarizer_data(cfg: Config, data: dict[str, np.ndarray], meta: dict, tok: A
     on_table = np.asarray(meta["on_table"])[rows]
     world = cfg.cotrl.sum_world
     feats = sm.episode_world(data, rows, start, last, scenes, on_table).feats if world else None
+    outcome = world and cfg.cotrl.sum_outcome
+    moved = sm.moves(sm.seen(data, rows, start), sm.seen(data, rows, last)) if outcome else None
     copies = [scenes] + [recolor(scenes, rng) for _ in range(cfg.train.sum_recolor if world else 0)]
     pointer = sm.points(cfg)
     runs, texts, ids, names = None, [], [], []
     for sc in copies:  # the copies share the actions: quantized once
-        runs, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband, runs)
+        runs, tx = sm.demo_texts(acts, valid, success, specs, sc, cfg.cotrl.quant_deadband, runs,
+                                 moved)  # fmt: skip
         texts += tx
         if world:
             ids.append(sm.object_ids(sc, on_table))

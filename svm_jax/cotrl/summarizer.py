@@ -91,6 +91,10 @@ MOVED_M = 0.003
 ``world_features`` to name it the mover."""
 
 
+APPROACH_M = 0.01
+"""Least distance (metres) the mover must close on the object it ends nearest for
+``demo_texts`` (with ``moved``) to say it pushed the one toward the other."""
+
 NAME_LEN = 8
 """Token slots of one object's referring expression in ``World.names``."""
 
@@ -194,6 +198,47 @@ def expand_pointers(tokens: jax.Array, names: jax.Array, vocab: int, length: int
     return out.at[rows, dest].set(piece.astype(tokens.dtype), mode="drop")
 
 
+def _roles(start: Any, end: Any) -> tuple[jax.Array, ...]:
+    """The mover, the object it ends nearest (one-hot [..., K] each, all zero where none)
+    and every object's distance to the mover at the end and at the start ([..., K],
+    metres), from the observations ``world_features`` reads."""
+    k = end.boxes.shape[-2]
+    mask = end.box_mask
+    # the mover: the object whose pose relative to the others changed most on average
+    # (an object it pushed changed against the mover alone; a box also shifts when the
+    # arm hides part of it)
+    change = jnp.linalg.norm(end.poses[..., :3] - start.poses[..., :3], axis=-1)
+    pair = mask[..., :, None] * mask[..., None, :] * (1.0 - jnp.eye(k, dtype=mask.dtype))
+    moving = jnp.sum(change * pair, -1) / jnp.maximum(jnp.sum(pair, -1), 1.0)
+    moved = jnp.max(moving, -1, keepdims=True) > MOVED_M
+    mover = jax.nn.one_hot(jnp.argmax(moving, -1), k, dtype=mask.dtype) * moved
+
+    # poses[m, j, :3]: object j relative to object m; the mover's row gives every distance
+    def dist(o: Any) -> jax.Array:
+        return jnp.linalg.norm(jnp.einsum("...m,...mjd->...jd", mover, o.poses[..., :3]), axis=-1)
+
+    d_end = dist(end)
+    far = jnp.where((mask > 0) & (mover == 0), d_end, jnp.inf)
+    nearest = jax.nn.one_hot(jnp.argmin(far, -1), k, dtype=mask.dtype)
+    nearest = nearest * jnp.isfinite(jnp.min(far, -1, keepdims=True))
+    return mover, nearest, d_end, dist(start)
+
+
+def moves(start: Any, end: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Host side: what a trajectory did to the objects, from its first and last
+    observation (``world_features``' inputs, leading axes [N]): the mover's slot, the
+    slot of the object it ended nearest (-1 where none) and how much closer to that
+    object it ended than it started (metres; 0 where there is no mover)."""
+    mover, nearest, d_end, d_start = jax.device_get(_roles(start, end))
+    has = mover.max(-1) > 0
+    near = nearest.max(-1) > 0
+    m = np.where(has, mover.argmax(-1), -1)
+    b = np.where(has & near, nearest.argmax(-1), -1)
+    j = np.maximum(b, 0)[:, None]
+    gain = np.take_along_axis(d_start, j, -1)[:, 0] - np.take_along_axis(d_end, j, -1)[:, 0]
+    return m, b, np.where(b >= 0, gain, 0.0).astype(np.float32)
+
+
 def world_features(start: Any, end: Any) -> jax.Array:
     """[..., K, F]: per object slot, from two observations with ``boxes`` [..., K, 4],
     ``box_mask`` [..., K], ``poses`` [..., K, K, 4] and ``hand_poses`` [..., K, 4]
@@ -210,20 +255,8 @@ def world_features(start: Any, end: Any) -> jax.Array:
     poses_e, poses_s = WORLD_SCALE * rows(end), WORLD_SCALE * rows(start)
     centre = lambda b: 0.5 * (b[..., :2] + b[..., 2:])  # noqa: E731
     shift = jnp.linalg.norm(centre(end.boxes) - centre(start.boxes), axis=-1) * mask
-    # the mover: the object whose pose relative to the others changed most on average
-    # (an object it pushed changed against the mover alone; a box also shifts when the
-    # arm hides part of it)
-    change = jnp.linalg.norm(end.poses[..., :3] - start.poses[..., :3], axis=-1)
-    pair = mask[..., :, None] * mask[..., None, :] * (1.0 - jnp.eye(k, dtype=mask.dtype))
-    moving = jnp.sum(change * pair, -1) / jnp.maximum(jnp.sum(pair, -1), 1.0)
-    moved = jnp.max(moving, -1, keepdims=True) > MOVED_M
-    mover = jax.nn.one_hot(jnp.argmax(moving, -1), k, dtype=shift.dtype) * moved
-    # poses[m, j, :3]: object j relative to object m; the mover's row gives every distance
-    rel = jnp.einsum("...m,...mjd->...jd", mover, end.poses[..., :3])
-    dist = WORLD_SCALE * jnp.linalg.norm(rel, axis=-1)
-    far = jnp.where((mask > 0) & (mover == 0), dist, jnp.inf)
-    nearest = jax.nn.one_hot(jnp.argmin(far, -1), k, dtype=shift.dtype)
-    nearest = nearest * jnp.isfinite(jnp.min(far, -1, keepdims=True))
+    mover, nearest, rel_end, _ = _roles(start, end)
+    dist = WORLD_SCALE * rel_end
     roles = jnp.stack([10.0 * shift, mover, nearest, dist], -1)
     f = jnp.concatenate([end.boxes, end.boxes - start.boxes, poses_e, poses_e - poses_s,
                          WORLD_SCALE * end.hand_poses, roles], -1)  # fmt: skip
@@ -573,17 +606,22 @@ def demo_texts(
     scenes: Sequence[Any],
     deadband: float = 0.1,
     runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    moved: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], list[str]]:
     """Runs of each demonstration and its target text.
 
     actions [N, T, 7], valid [N, T], success [N]; specs / scenes: N ``TaskSpec`` /
-    ``ChainSpec`` and scene tuples. Success -> ``description(spec, scene)``; else
-    ``describe_motion`` of the per-step primitives, naming the moved object. ``runs``:
-    these actions' runs from an earlier call (the same actions in other scenes), not
-    quantized again.
+    ``ChainSpec`` and scene tuples. Success -> ``description(spec, scene)``. Otherwise,
+    without ``moved``: ``describe_motion`` of the per-step primitives, naming the task's
+    first object. With ``moved`` (``moves`` of the trajectories: mover, the object it
+    ended nearest, metres it closed on it; ``cotrl.sum_outcome``) the text says what the
+    trajectory did to the objects: "pushed A toward B" where the mover A ended at least
+    ``APPROACH_M`` closer to its nearest object B, else ``describe_motion`` naming the
+    mover (or no object where none moved). ``runs``: these actions' runs from an earlier
+    call (the same actions in other scenes), not quantized again.
     """
     from svm_jax.env import language
-    from svm_jax.env.spec import ChainSpec
+    from svm_jax.env.spec import ChainSpec, TaskSpec
 
     if runs is None:
         runs = jax.device_get(q.quantize_runs(jnp.asarray(actions), jnp.asarray(valid), deadband))
@@ -592,9 +630,22 @@ def demo_texts(
         if success[i] > 0:
             texts.append(language.description(spec, scene))
             continue
-        first = spec.tasks[0] if isinstance(spec, ChainSpec) else spec
-        obj = language.refer(first.objects[0], scene)
-        texts.append(language.describe_motion(q.expand(*(r[i] for r in runs)), obj=obj))
+        symbols = q.expand(*(r[i] for r in runs))
+        if moved is None:
+            first = spec.tasks[0] if isinstance(spec, ChainSpec) else spec
+            texts.append(
+                language.describe_motion(symbols, obj=language.refer(first.objects[0], scene))
+            )
+            continue
+        a, b, gain = (int(moved[0][i]), int(moved[1][i]), float(moved[2][i]))
+        if a >= 0 and b >= 0 and gain >= APPROACH_M:
+            try:
+                texts.append(language.description(TaskSpec("push", (a, b)), scene))
+                continue
+            except language.LanguageError:  # objects the scene cannot tell apart
+                pass
+        obj = language.refer(a, scene) if a >= 0 else None
+        texts.append(language.describe_motion(symbols, obj=obj))
     return runs, texts
 
 
@@ -605,6 +656,12 @@ class _Seen(NamedTuple):
     box_mask: np.ndarray
     poses: np.ndarray
     hand_poses: np.ndarray
+
+
+def seen(data: dict[str, np.ndarray], rows: np.ndarray, t: np.ndarray) -> _Seen:
+    """Host side: the observation fields ``world_features`` and ``moves`` read, of
+    episodes ``rows`` [M] (``svm_jax.data.demos`` arrays) at steps ``t`` [M]."""
+    return _Seen(*(data[f][rows, t] for f in _Seen._fields))
 
 
 def episode_world(
@@ -622,7 +679,7 @@ def episode_world(
     observation and its last); ``scenes`` [M] and ``on_table`` [M, K] are those episodes';
     with ``tok``, the objects' ``object_names`` too."""
     ids = object_ids(scenes, on_table)
-    at = lambda t: _Seen(*(data[f][rows, t] for f in _Seen._fields))  # noqa: E731
+    at = lambda t: seen(data, rows, t)  # noqa: E731
     names = None if tok is None else object_names(scenes, on_table, tok)
     return World(ids, np.asarray(world_features(at(start), at(end)), np.float32), names)
 
