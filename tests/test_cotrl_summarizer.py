@@ -154,6 +154,39 @@ def test_world_features_and_object_ids_follow_the_scene():
                              [0, 0, 0]]]  # fmt: skip
 
 
+def test_outcome_texts_say_which_object_closed_on_which():
+    """``moves`` against distances computed here from the positions, and the targets
+    ``demo_texts`` writes from them (``cotrl.sum_outcome``)."""
+    k = CFG.env.max_objects
+    on = np.zeros((4, k))
+    on[:, :3] = 1  # noqa: E702
+    pos0 = np.zeros((4, k, 3))
+    pos0[:, 1, 0], pos0[:, 2, 1] = 0.2, 0.2
+    pos1 = pos0.copy()
+    pos1[0, 0, 0] = 0.12  # row 0: object 0 slides 12 cm toward object 1
+    pos1[1, 2, 1] = 0.205  # row 1: object 2 moves 5 mm away from the others
+    pos1[3, 0, 0] = 0.12  # row 3: as row 0, and the task was done
+    mover, nearest, gain = sm.moves(_seen(pos0, on), _seen(pos1, on))
+    assert mover.tolist() == [0, 2, -1, 0] and nearest.tolist() == [1, 0, -1, 1]
+    d = lambda p, a, b: np.linalg.norm(p[:, a] - p[:, b], axis=-1)  # noqa: E731
+    want = [d(pos0, 0, 1)[0] - d(pos1, 0, 1)[0], d(pos0, 2, 0)[1] - d(pos1, 2, 0)[1], 0.0]
+    np.testing.assert_allclose(gain[:3], want, atol=1e-6)
+    scene = (ObjectDesc("red", "cube"), ObjectDesc("blue", "plate"), ObjectDesc("green", "can"))
+    spec = TaskSpec("stack", (0, 1))
+    acts = np.zeros((4, 5, 7), np.float32)
+    acts[:, :, 6] = 1.0
+    acts[:, :3, 1] = 1.0  # three steps left
+    acts[:, 3:, 6] = -1.0  # then close the gripper
+    _, texts = sm.demo_texts(acts, np.ones((4, 5)), np.array([0, 0, 0, 1]), [spec] * 4,
+                             [scene] * 4, moved=(mover, nearest, gain))  # fmt: skip
+    assert texts == [
+        "pushed the red cube toward the blue plate",
+        "moved left, picked up the green can then stopped",
+        "moved left, picked up an object then stopped",
+        language.description(spec, scene),
+    ]
+
+
 def _moved_object_pairs(n: int, seed: int, tok, names: bool = False):
     """n scenes of 3 distinct objects; one is lifted after the same motion; the text
     names it as ``language.refer`` does -> (SummaryBatch, texts)."""
