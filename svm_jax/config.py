@@ -307,7 +307,9 @@ class CotrlConfig:
     """With ``sum_world``: the summarizer learns to say what a trajectory that did not
     succeed did to the objects ("pushed A toward B" where the object that moved closed on
     the one it ended nearest, ``summarizer.demo_texts``) instead of only its motion, so
-    its summary states the relation the trajectory ended in."""
+    its summary states the relation the trajectory ended in. Measured against motion
+    targets in ``experiments/results/summarizer_fit_tiny_outcome.md`` and
+    ``reward_validity_tiny_outcome.md``."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
     sum_lr: float = 1e-3

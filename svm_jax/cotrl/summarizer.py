@@ -30,8 +30,10 @@ trained on (``experiments/summarizer_fit.py`` measures that on held-out demonstr
 
 Training (eq. 9) is teacher-forced cross-entropy on (demonstration symbols,
 description) pairs; ``demo_pairs`` builds them from a demonstration directory:
-``language.description(spec, scene)`` for successful episodes,
-``language.describe_motion`` of the quantized actions for the others.
+``language.description(spec, scene)`` for successful episodes; for the others, what
+they did to the objects (``cotrl.sum_outcome``: "pushed A toward B" where the object
+that moved closed on the one it ended nearest, ``moves``), else
+``language.describe_motion`` of the quantized actions.
 Decoding is greedy into a fixed buffer (jittable).
 """
 
