@@ -390,7 +390,8 @@ def test_the_default_encoder_without_its_package_stops_before_anything_is_writte
 def test_summarizer_prefix_pairs_stop_before_the_end(expert_demo_dir, tmp_path):
     """train.sum_prefixes: per demonstration longer than T + 1 steps, that many pairs from
     its start to a step in [T + 1, its length), each with its motion as the target (not
-    the task's description, which only an episode's end earns)."""
+    the task's description, which only an episode's end earns; with motion targets: an
+    outcome target says "pushed A toward B" of any pair whose mover closed on B)."""
     import dataclasses
 
     from svm_jax.data import demos
@@ -402,8 +403,8 @@ def test_summarizer_prefix_pairs_stop_before_the_end(expert_demo_dir, tmp_path):
     cfg = dataclasses.replace(
         cfg,
         train=dataclasses.replace(cfg.train, sum_recolor=0, sum_prefixes=3),
-        cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=False),  # targets spelled out
-    )
+        cotrl=dataclasses.replace(cfg.cotrl, sum_pointer=False, sum_outcome=False),
+    )  # targets spelled out
     tok = train_tokenizer(language.corpus(), cfg.text.vocab_size, tmp_path)
     d, meta = demos.load(expert_demo_dir)
     data = train.summarizer_data(cfg, d, meta, tok)
