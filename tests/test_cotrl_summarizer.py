@@ -76,13 +76,19 @@ def test_summarizer_learns_pairs_and_decodes_a_training_description(tok):
     assert ids_out.shape == (16, TEXT_LEN) and int(m_out[0].sum()) == int(mask[0].sum())
 
 
-def test_demo_texts_use_description_for_success_and_motion_otherwise():
+def _left_then_pick(n: int):
+    """A scene of three objects, a stack task in it and n copies of one motion (three
+    steps left, then the gripper closes) -> (scene, spec, actions [n, 5, 7])."""
     scene = (ObjectDesc("red", "cube"), ObjectDesc("blue", "plate"), ObjectDesc("green", "can"))
-    spec = TaskSpec("stack", (0, 1))
-    acts = np.zeros((2, 5, 7), np.float32)
+    acts = np.zeros((n, 5, 7), np.float32)
     acts[:, :, 6] = 1.0
     acts[:, :3, 1] = 1.0  # three steps left
     acts[:, 3:, 6] = -1.0  # then close the gripper
+    return scene, TaskSpec("stack", (0, 1)), acts
+
+
+def test_demo_texts_use_description_for_success_and_motion_otherwise():
+    scene, spec, acts = _left_then_pick(2)
     runs, texts = sm.demo_texts(acts, np.ones((2, 5)), np.array([1, 0]), [spec] * 2, [scene] * 2)
     assert texts[0] == language.description(spec, scene)
     assert texts[1] == "moved left, picked up the red cube then stopped"
@@ -171,12 +177,7 @@ def test_outcome_texts_say_which_object_closed_on_which():
     d = lambda p, a, b: np.linalg.norm(p[:, a] - p[:, b], axis=-1)  # noqa: E731
     want = [d(pos0, 0, 1)[0] - d(pos1, 0, 1)[0], d(pos0, 2, 0)[1] - d(pos1, 2, 0)[1], 0.0]
     np.testing.assert_allclose(gain[:3], want, atol=1e-6)
-    scene = (ObjectDesc("red", "cube"), ObjectDesc("blue", "plate"), ObjectDesc("green", "can"))
-    spec = TaskSpec("stack", (0, 1))
-    acts = np.zeros((4, 5, 7), np.float32)
-    acts[:, :, 6] = 1.0
-    acts[:, :3, 1] = 1.0  # three steps left
-    acts[:, 3:, 6] = -1.0  # then close the gripper
+    scene, spec, acts = _left_then_pick(4)
     _, texts = sm.demo_texts(acts, np.ones((4, 5)), np.array([0, 0, 0, 1]), [spec] * 4,
                              [scene] * 4, moved=(mover, nearest, gain))  # fmt: skip
     assert texts == [
