@@ -13,11 +13,11 @@ stages on a trained run (its demonstrations, text stack and final policy):
   expert, random actions and the policy on the seen split's eval bank
   (``reward_validity.rollouts``), whole episodes as ``reward_validity`` scores them;
 * per set it reports how often the greedy summary is the summarizer's target text
-  (``summarizer.demo_texts``: the task's description when the episode succeeded, its
-  motion or, with ``cotrl.sum_outcome``, what it did to the objects otherwise), how often the summary is the task's description ("says done") on
-  successes and on failures, and the ROC-AUC of CLIPScore for success, of the summary
-  and of the target text itself (the reward a summarizer that wrote its targets would
-  give; phi's part alone).
+  (``summarizer.demo_texts``: the task's description when the episode succeeded, else
+  what it did to the objects with ``cotrl.sum_outcome``, or its motion), how often the
+  summary is the task's description ("says done") on successes and on failures, and
+  the ROC-AUC of CLIPScore for success, of the summary and of the target text itself
+  (the reward a summarizer that wrote its targets would give; phi's part alone).
 
 Intervals: 95 % percentile bootstrap over episodes. Writes STEM.md (default
 experiments/results/summarizer_fit_<preset>.md).
