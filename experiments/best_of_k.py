@@ -20,11 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 

@@ -34,8 +34,7 @@ from svm_jax.xla_flags import set_mjx_cpu_flags
 
 set_mjx_cpu_flags()  # before jax is imported
 
-import provenance  # noqa: E402
-
+from svm_jax import report  # noqa: E402
 from svm_jax.bench import decoder as bench_decoder  # noqa: E402
 
 MODES = {("mamba", "step"): "Mamba recurrent step",
@@ -159,7 +158,7 @@ def write(rows: list[dict], out: Path, preset: str, argv: list[str], seconds: fl
     stem = out / f"efficiency_{preset}"
     paths = {"md": Path(f"{stem}.md"), "csv": Path(f"{stem}.csv"),
              "runtime": Path(f"{stem}_runtime.png"), "memory": Path(f"{stem}_memory.png")}  # fmt: skip
-    md = [provenance.header(f"Decoder efficiency, preset {preset} (Table 3)", preset, argv),
+    md = [report.header(f"Decoder efficiency, preset {preset} (Table 3)", preset, argv),
           "Median wall time of the jitted decoder alone (no encoder, no heads); memory is the "
           "compiled executable's arguments + outputs + temporaries - aliased. For the KV-cache "
           "step the cache has h entries; the Mamba state does not depend on h.\n"]  # fmt: skip
@@ -196,7 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--warmup", type=int, default=3, help="steps not timed per horizon")
     ap.add_argument("--reps", type=int, default=3, help="timed sequence forwards")
     ap.add_argument("--max-gb", type=float, default=6.0, help="skip bigger sequence forwards")
-    ap.add_argument("--out", default=str(provenance.REPO / "experiments" / "results"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
     t0 = time.time()
     try:

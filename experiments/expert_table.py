@@ -16,12 +16,9 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import sys
 import time
 from collections import Counter
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
@@ -29,8 +26,8 @@ set_mjx_cpu_flags()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 
+from svm_jax import report  # noqa: E402
 from svm_jax.config import ConfigError, EnvConfig, env_overrides, get_preset  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
@@ -144,7 +141,7 @@ def main() -> None:
     stem = Path(args.out or RESULTS / f"expert_{args.preset}")
     stem.parent.mkdir(parents=True, exist_ok=True)
     cols = [c for c in rows[0] if c != "success"]
-    md = [provenance.header("The scripted expert per task family", args.preset),
+    md = [report.header("The scripted expert per task family", args.preset),
           f'- episodes from the "train" task bank of seed {args.seed}, state observations, '
           f"batch {args.batch}{', EnvConfig ' + ' '.join(args.set) if args.set else ''}; "
           f"success [Wilson 95 %], the other columns mean ± 95 % "

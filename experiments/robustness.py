@@ -34,10 +34,9 @@ from svm_jax.xla_flags import set_mjx_cpu_flags
 set_mjx_cpu_flags()  # before jax is imported
 
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 
 from svm_jax import config as config_lib  # noqa: E402
-from svm_jax import evaluate  # noqa: E402
+from svm_jax import evaluate, report  # noqa: E402
 from svm_jax.report import ci95, rate_ci  # noqa: E402
 
 POLICIES = ("policy", "expert", "random")
@@ -128,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--runs", nargs="*", default=[], help="more run directories (seeds) to pool")
     ap.add_argument("--episodes", type=int, default=0, help="per condition (0: eval_episodes)")
     ap.add_argument("--which", default="latest", choices=["latest", "best"], help="checkpoint")
-    ap.add_argument("--out", default=str(provenance.REPO / "experiments" / "results"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     args = ap.parse_args(argv)
     if args.episodes < 0:
         raise SystemExit(f"robustness: --episodes {args.episodes}: must be >= 0")
@@ -138,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
     out, name = Path(args.out), run.resolve().name
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    md = [provenance.header(f"Robustness of {name} (Tables 4 and 5)", cfg.name,
+    md = [report.header(f"Robustness of {name} (Tables 4 and 5)", cfg.name,
                             ["experiments/robustness.py", *(argv or sys.argv[1:])]),  # fmt: skip
           f"{ev.episodes} episodes per condition, {len(policies)} run(s); "
           "success cells are the rate with its Wilson 95 % interval over episodes, error "

@@ -15,13 +15,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import provenance  # noqa: E402
-
+from svm_jax.report import header  # noqa: E402
 from svm_jax.train import PHASES  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -44,7 +40,7 @@ def report(run: Path, wall_s: float | None, peak_gb: float | None, note: str = "
     with open(run / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     t = cfg["train"]
-    md = [provenance.header("The tiny run: python -m svm_jax.train", cfg.get("name", "?")),
+    md = [header("The tiny run: python -m svm_jax.train", cfg.get("name", "?")),
           f"- run: `{run}`; seed {cfg.get('seed')}; {t.get('demo_episodes')} demonstrations, "
           f"{t.get('bc_steps')} pretraining (BC) steps, {t.get('dagger_rounds')} DAgger rounds, "
           f"{t.get('cotrl_steps')} CoT-RL steps; evaluation: {t.get('eval_episodes')} episodes "

@@ -101,7 +101,7 @@ class EnvConfig:
     max_geom_pairs: int = 12
     """MJX broad-phase cap per collision-function group: only the pairs with the nearest
     bounding spheres are collided, and a group costs what its cap does. What a cap misses
-    is measured by ``experiments/broadphase_cap.py`` (BUILD_NOTES, The world)."""
+    is measured by ``research/broadphase_cap.py`` (BUILD_NOTES, The world)."""
     obs_mode: str = "full"
     """full (images + primitives) | state (one vector, for brax's PPO)."""
     task_bank_size: int = 512
@@ -200,7 +200,7 @@ class ModelConfig:
     temporal ensemble of the last H predictions of each step (``chunk_ensemble``). A state
     MLP fitted on 32 demonstrations replays 81 % of them with H = 16 against 34 % with
     H = 1, and reaches 22 % on new layouts from 100 (6 % with H = 1;
-    ``experiments/bc_state.py --chunk``, BUILD_NOTES)."""
+    ``research/bc_state.py --chunk``, BUILD_NOTES)."""
     chunk_ensemble: float = 0.1
     """m of the temporal ensemble: a prediction made i steps earlier weighs exp(m i)
     (older first, as ACT); -1 runs each chunk open loop, a new one every H steps."""
@@ -302,13 +302,13 @@ class CotrlConfig:
     """The summarizer's decoder names an object by pointing at its token (written out as
     the object's name) instead of spelling its colour, shape and size (with
     ``sum_world``; a symbols-only summarizer spells). Measured against spelling in
-    ``experiments/results/summarizer_fit_tiny_pointer.md``."""
+    ``research/results/summarizer_fit_tiny_pointer.md``."""
     sum_outcome: bool = True
     """With ``sum_world``: the summarizer learns to say what a trajectory that did not
     succeed did to the objects ("pushed A toward B" where the object that moved closed on
     the one it ended nearest, ``summarizer.demo_texts``) instead of only its motion, so
     its summary states the relation the trajectory ended in. Measured against motion
-    targets in ``experiments/results/summarizer_fit_tiny_outcome.md`` and
+    targets in ``research/results/summarizer_fit_tiny_outcome.md`` and
     ``reward_validity_tiny_outcome.md``."""
     summary_len: int = 24
     """Tokens the summarizer writes (greedy, fixed buffer)."""
@@ -420,7 +420,7 @@ class TrainConfig:
     """Weight of the object pointers' cross-entropy against the task's objects A and B
     (``pretrain.pointer_loss``; 0 = none). Before the pointers the policy's fit did not
     change when each episode got another's instruction: it never learned which object
-    the instruction names (``experiments/vla_fit.py``, BUILD_NOTES, Training)."""
+    the instruction names (``research/vla_fit.py``, BUILD_NOTES, Training)."""
     bc_grounding: int = 16
     """Grounding instructions per demonstration: other tasks of its family on the same
     table, phrased as the bank phrases them, on which pretraining also scores the object
@@ -502,11 +502,11 @@ TINY = Config(
     ),
 )
 """The tiny preset: the dataclass defaults, on push alone with 128 noise-injected
-demonstrations, 500 pretraining steps (``experiments/results/learning_curve_tiny.md``:
+demonstrations, 500 pretraining steps (``research/results/learning_curve_tiny.md``:
 the same success as 1000), one DAgger round, and CoT-RL's beam search from the first
 observation (no prefix rollout: one physics step fewer in its program) with AdamW at
 3e-5 (at the paper's 3e-4 its 4 steps took the policy from 42.2 to 26.6 % of 64 episodes,
-``experiments/results/phase_success_tiny_cotrl_lr3e-4.md``), in 128-step episodes
+``research/results/phase_success_tiny_cotrl_lr3e-4.md``), in 128-step episodes
 (``episode_length_tiny.md``) of 5 physics steps of 10 ms (the expert pushes as well as
 at 10 x 5 ms in half the time, ``expert_tiny_push_dt{5,10}ms.md``; it fails grasps,
 ``expert_tiny_substeps5.md``) with 8 pairs collided per MJX collision group
@@ -542,7 +542,7 @@ SMALL = Config(
 (grasps need 5 ms, ``expert_tiny_substeps5.md``), 2048 noise-injected demonstrations, 4000
 pretraining steps of 32 windows, two DAgger rounds of 256 episodes and 50
 CoT-RL steps of 16 worlds; aimed at about 30 minutes on one GPU, not yet measured
-(``experiments/gpu_small.sh`` runs it and Table 1)."""
+(``bash experiments/gpu.sh small`` runs it and Table 1)."""
 
 PRESETS: dict[str, Config] = {
     "tiny": TINY,

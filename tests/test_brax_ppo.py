@@ -11,7 +11,7 @@ import pytest
 
 @pytest.mark.slow
 def test_brax_ppo_trains_on_the_state_observation():
-    path = Path(__file__).parents[1] / "experiments" / "brax_ppo_state.py"
+    path = Path(__file__).parents[1] / "research" / "brax_ppo_state.py"
     spec = importlib.util.spec_from_file_location("brax_ppo_state", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

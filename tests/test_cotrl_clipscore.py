@@ -2,7 +2,7 @@
 task success does not fall.
 
 ``test_cotrl_raises_the_mean_clipscore_on_the_tiny_preset``: the benchmark's measurement
-(``experiments/cotrl_clipscore.py``) on seed 0, 60 steps, the mean CLIPScore over 16
+(``research/cotrl_clipscore.py``) on seed 0, 60 steps, the mean CLIPScore over 16
 fixed evaluation keys of 8 worlds each, before and after; the lower bound of the paired
 95 % interval over the keys must be above 0. Measured on copies of such a run on this
 CPU: +0.105 ± 0.050 and +0.101 ± 0.076. With 4 keys the interval was ± 0.14, too wide
@@ -30,7 +30,8 @@ import pytest
 
 from svm_jax import train
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+for _folder in ("experiments", "research"):  # cotrl_success.py, cotrl_clipscore.py
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / _folder))
 
 RISE = ["cotrl.num_envs=8", "cotrl.beam_width=8", "cotrl.beam_samples=8",
         "cotrl.advantage=group", "cotrl.lr=1e-4"]  # fmt: skip

@@ -11,13 +11,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-EXPERIMENTS = Path(__file__).parents[1] / "experiments"
+REPO = Path(__file__).parents[1]
 
 
 def _script(name: str):
-    """Import ``experiments/<name>.py`` (its folder on sys.path, as when run as a script)."""
-    if str(EXPERIMENTS) not in sys.path:
-        sys.path.insert(0, str(EXPERIMENTS))
+    """Import ``experiments/<name>.py`` or ``research/<name>.py`` (its folder on sys.path,
+    as when run as a script)."""
+    folder = next(
+        d for d in (REPO / "experiments", REPO / "research") if (d / f"{name}.py").exists()
+    )
+    if str(folder) not in sys.path:
+        sys.path.insert(0, str(folder))
     return importlib.import_module(name)
 
 
@@ -366,7 +370,8 @@ def test_provenance_names_the_shipped_commit_over_a_stale_git(monkeypatch):
     sender names in ``$SVM_JAX_COMMIT`` wins; without it the header is git's HEAD."""
     import re
 
-    provenance = _script("provenance")
+    from svm_jax import report as provenance
+
     monkeypatch.delenv("SVM_JAX_COMMIT", raising=False)
     assert re.fullmatch(r"[0-9a-f]{40}(\+dirty)?|unknown", provenance.commit())
     monkeypatch.setenv("SVM_JAX_COMMIT", "ab" * 20)

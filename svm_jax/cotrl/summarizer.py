@@ -26,7 +26,7 @@ runs and objects together.
 Pointing (``cotrl.sum_pointer``, on by default): the decoder names an object by pointing
 at its token, and the pointer is written out as the object's name (``object_names``,
 ``expand_pointers``), so it copies names instead of spelling them from the layouts it was
-trained on (``experiments/summarizer_fit.py`` measures that on held-out demonstrations).
+trained on (``research/summarizer_fit.py`` measures that on held-out demonstrations).
 
 Training (eq. 9) is teacher-forced cross-entropy on (demonstration symbols,
 description) pairs; ``demo_pairs`` builds them from a demonstration directory:

@@ -4,7 +4,7 @@ own scenes, so the object pointers learn the words, not the layouts.
 A demonstration pairs each scene with one instruction, so 64-128 of them name only
 64-128 (object, words) pairs, and the pointers memorise them: on a push run they pick
 the spec's objects on 99.5 % of its training steps and on 61 % of steps of
-expert episodes on new layouts (``experiments/vla_fit.py --heldout``, BUILD_NOTES).
+expert episodes on new layouts (``research/vla_fit.py --heldout``, BUILD_NOTES).
 For every episode this draws ``per_episode`` further tasks of the same family on the
 same table (other objects, ``language.sample_spec``), phrased as the bank phrases
 them; pretraining scores the pointers on them at a few frames of each window

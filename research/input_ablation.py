@@ -1,7 +1,7 @@
 """Which input the trained policy's success rests on: its closed-loop success with one
 input taken away at test time.
 
-    python experiments/input_ablation.py --run RUN_DIR [--episodes 64] [--out STEM]
+    python research/input_ablation.py --run RUN_DIR [--episodes 64] [--out STEM]
 
 Loads the run's final policy (``runs.load_policy``: after CoT-RL, else DAgger, else
 pretraining) and rolls it out on the run's final evaluation episodes (the seen split's
@@ -22,7 +22,7 @@ Every condition is an input of the one compiled rollout (gates, instruction tabl
 parameters are carry inputs), so they share its program. Per row: success [Wilson 95
 %], spatial error mean ± 95 % Student-t, and the paired difference from the full row
 (episodes are the same layouts; percentile bootstrap over them). Writes STEM.md
-(default experiments/results/input_ablation_<preset>.md).
+(default research/results/input_ablation_<preset>.md).
 """
 
 from __future__ import annotations

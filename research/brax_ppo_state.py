@@ -1,6 +1,6 @@
 """Baseline: brax's own PPO trainer on the tabletop's state observation.
 
-    python experiments/brax_ppo_state.py --timesteps 200000 --envs 64
+    python research/brax_ppo_state.py --timesteps 200000 --envs 64
 
 The environment is used unchanged through brax's training wrappers
 (EpisodeWrapper, AutoResetWrapper, VmapWrapper); obs_mode="state" gives one

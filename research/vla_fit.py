@@ -1,7 +1,7 @@
 """Does a trained run's policy fit its demonstrations, and does it act on them?
 
-    python experiments/vla_fit.py --run runs/tiny [--episodes 16] [--phase pretrain] [--new 32]
-        [--heldout 32] [--out experiments/results/vla_fit_tiny.md]
+    python research/vla_fit.py --run runs/tiny [--episodes 16] [--phase pretrain] [--new 32]
+        [--heldout 32] [--out research/results/vla_fit_tiny.md]
 
 Reads a run directory of ``python -m svm_jax.train`` (its config, demonstrations,
 frozen text side and a policy checkpoint) and measures, on the run's own successful
@@ -32,14 +32,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import provenance  # noqa: E402
-
+from svm_jax import report  # noqa: E402
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
 set_mjx_cpu_flags()
@@ -193,7 +189,7 @@ def main(argv: list[str] | None = None) -> None:
 
         new = Evaluator(cfg, text, [(g, params)], args.new).condition("seen")
 
-    md = [provenance.header("Fit and replay of a trained run's policy", cfg.name)]
+    md = [report.header("Fit and replay of a trained run's policy", cfg.name)]
     md.append(
         f"- run: `{root}`; policy checkpoint: {phases[0] if args.phase else 'latest phase'}; "
         f"{t.demo_episodes} demonstrations ({len(ok)} successful), {t.bc_steps} pretraining "

@@ -1,6 +1,6 @@
 """Where an MJX physics step's time goes: each stage of ``mjx.step``, and each collision group.
 
-    python experiments/physics_profile.py [--batch 16] [--preset tiny] [--reps 5]
+    python research/physics_profile.py [--batch 16] [--preset tiny] [--reps 5]
 
 Each stage of MJX's forward dynamics (kinematics, inertia, collision, constraints,
 velocity terms, actuation, solver, implicit integration) is jitted and vmapped on its
@@ -9,17 +9,14 @@ reset episodes, and timed (median of ``--reps`` after a warm-up); the whole
 ``mjx.step`` beside them (XLA fuses across stages, so the parts add up to more than
 it). Then each collision-function group of the collision stage alone, as MJX runs it:
 the ``max_geom_pairs`` nearest candidate pairs (planes uncapped). Writes
-experiments/results/physics_profile_<preset>.md.
+research/results/physics_profile_<preset>.md.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
@@ -27,12 +24,12 @@ set_mjx_cpu_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import provenance  # noqa: E402
 from mujoco import mjx  # noqa: E402
 from mujoco.mjx._src import collision_driver as cd  # noqa: E402
 from mujoco.mjx._src import constraint, smooth, solver  # noqa: E402
 from mujoco.mjx._src import forward as fw  # noqa: E402
 
+from svm_jax import report  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -118,7 +115,7 @@ def main() -> None:
         ms = timed(group_fn(m, key, cap), d0, args.reps)
         groups.append((name, len(pairs), n, cd._COLLISION_FUNC[key.types].ncon, ms))
         print(groups[-1], flush=True)
-    md = [provenance.header("Where an MJX physics step's time goes", args.preset),
+    md = [report.header("Where an MJX physics step's time goes", args.preset),
           f"- split {args.split}, {args.batch} freshly reset worlds, nq {mj.nq}, nv {mj.nv}, "
           f"{mj.ngeom} geoms, cap {cap} pairs per collision group; each part jitted and "
           f"vmapped on its own, median of {args.reps} timed calls after a warm-up "

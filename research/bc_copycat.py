@@ -1,6 +1,6 @@
 """Does a run's behaviour-cloned policy copy the previous action? (the copycat check)
 
-    python experiments/bc_copycat.py --run RUN_DIR [--batches 3] [--batch 8] [--window 32]
+    python research/bc_copycat.py --run RUN_DIR [--batches 3] [--batch 8] [--window 32]
 
 On training batches of the run's demonstrations (``demos.batch_at``, steps 10000+),
 prints the pretrained policy's MSE with the teacher's previous action as input and

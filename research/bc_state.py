@@ -1,11 +1,11 @@
 """How many demonstrations does behaviour cloning need here, given perfect state?
 
-    python experiments/bc_state.py [--preset tiny] [--episodes 320] [--batch 64]
+    python research/bc_state.py [--preset tiny] [--episodes 320] [--batch 64]
         [--sizes 64,128,256] [--chunks 1,16] [--ensemble 0.1] [--dagger 2]
         [--eval-episodes 64] [--holdout 16] [--steps 3000] [--features relative|raw|egocentric|nearfield]
         [--input-noise 0.5] [--control integrator|hand] [--hand-step 0.02]
         [--replay | --no-replay] [--families F1,F2] [--six-dof] [--dart SIGMA]
-        [--dart-dims 0,1,2,3,4,5] [--cache FILE] [--out experiments/results]
+        [--dart-dims 0,1,2,3,4,5] [--cache FILE] [--out research/results]
 
 The learnability ceiling of the tabletop for behaviour cloning, without perception:
 the scripted expert runs in ``obs_mode="state"`` (proprioception with the controller's
@@ -103,9 +103,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-import provenance  # noqa: E402
 
-from svm_jax import agent  # noqa: E402
+from svm_jax import agent, report  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
@@ -661,7 +660,7 @@ def main(argv=None) -> None:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
             w.writeheader()
             w.writerows(rows)
-        head = provenance.header(title, args.preset).rstrip("\n")
+        head = report.header(title, args.preset).rstrip("\n")
         state = [] if done else ["- incomplete: the run had not finished when this was written"]
         lines = [
             head,

@@ -1,7 +1,7 @@
 """CoT-RL in the policy's imagination: is the CLIPScore reward climbable at all?
 
-    python experiments/cotrl_imagination.py --run RUN_DIR diversity
-    python experiments/cotrl_imagination.py --run RUN_DIR train [--horizon 8] [--no-mean]
+    python research/cotrl_imagination.py --run RUN_DIR diversity
+    python research/cotrl_imagination.py --run RUN_DIR train [--horizon 8] [--no-mean]
                                             [--lr 1e-4] [--epochs 2] [--steps 20]
 
 A diagnostic beside ``cotrl_clipscore.py``. With the task term off (the default) the

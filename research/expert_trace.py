@@ -1,6 +1,6 @@
 """Step-by-step traces of the scripted expert's episodes: where and why it fails.
 
-    python experiments/expert_trace.py [--split seen] [--batch 32] [--calls 0,1] [--seed 1]
+    python research/expert_trace.py [--split seen] [--batch 32] [--calls 0,1] [--seed 1]
         [--every 10] [--all] [--entries 84,200]
 
 Rolls out the same episodes as ``expert_table.py`` (calls ``--calls`` of its batched

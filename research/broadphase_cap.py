@@ -1,6 +1,6 @@
 """The contacts MJX's broad-phase cap (``EnvConfig.max_geom_pairs``) would miss.
 
-    python experiments/broadphase_cap.py [--families push] [--distractors none]
+    python research/broadphase_cap.py [--families push] [--distractors none]
         [--episodes 32] [--noise 0.3] [--caps 2,4,6,8,12] [--preset tiny]
 
 MJX collides, each substep and in each collision-function group, only the
@@ -11,17 +11,14 @@ collides every candidate pair of every capped group at each control step, counts
 pairs in contact (distance < 0), and counts those that a cap of k would have left
 out (k pairs of the group with nearer bounding spheres). A cap that misses none on
 a task set changes nothing the solver sees there. Writes
-experiments/results/broadphase_cap_<preset>_<families>.md / .csv.
+research/results/broadphase_cap_<preset>_<families>.md / .csv.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
@@ -30,7 +27,6 @@ set_mjx_cpu_flags()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 from mujoco.mjx._src import collision_driver as cd  # noqa: E402
 
 from svm_jax import report  # noqa: E402
@@ -79,7 +75,7 @@ def main() -> None:
     ap.add_argument("--noise", type=float, default=0.3, help="DART noise on the expert")
     ap.add_argument("--caps", default="2,4,6,8,12")
     ap.add_argument("--preset", default="tiny")
-    ap.add_argument("--out", default="", help="stem (default under experiments/results/)")
+    ap.add_argument("--out", default="", help="stem (default under research/results/)")
     args = ap.parse_args()
     caps = tuple(int(x) for x in args.caps.split(","))
     fams = "" if args.families == "all" else args.families
@@ -128,7 +124,7 @@ def main() -> None:
     stem = Path(args.out or RESULTS / f"broadphase_cap_{args.preset}_{name}")
     stem.parent.mkdir(parents=True, exist_ok=True)
     cols = list(rows[0])
-    md = [provenance.header("Contacts the MJX broad-phase cap misses", args.preset),
+    md = [report.header("Contacts the MJX broad-phase cap misses", args.preset),
           f"- families {args.families}, distractors {args.distractors}, seen split, train bank of seed 0; {args.episodes} "
           f"expert episodes x {cfg.episode_steps} control steps with DART noise "
           f"{args.noise} (expert success {100 * succ.mean():.1f} %); at every control step "

@@ -1,6 +1,6 @@
 """Does CoT-RL raise the CLIPScore reward? From a run's behaviour-cloned policy, per seed:
 
-    python experiments/cotrl_clipscore.py --run RUN_DIR [--seeds 0,1,2] [--steps 10]
+    python research/cotrl_clipscore.py --run RUN_DIR [--seeds 0,1,2] [--steps 10]
                                           [--eval-keys 4] [--fixed] [--set section.field=V ...]
 
 1. mean CLIPScore of the pretrained policy's beam candidates on ``--eval-keys``

@@ -1,6 +1,6 @@
 """How long a run's policy takes to succeed: success within T control steps, for several T.
 
-    python experiments/episode_length.py --run RUN_DIR [--phases pretrain,cotrl]
+    python research/episode_length.py --run RUN_DIR [--phases pretrain,cotrl]
         [--episodes 64] [--steps 160] [--out STEM]
 
 Rolls the policy of each phase out for ``--steps`` control steps on the run seed's
@@ -9,24 +9,20 @@ step at which each episode succeeded. An episode stops at its success and the po
 acts the same up to step T whatever the horizon, so "success within T" is the success
 rate the same policy would have in T-step episodes. Beside it, the run's
 demonstrations (the noisy expert on the "train" bank): the share of them that
-succeeded within T. Writes STEM.md (default experiments/results/episode_length_<preset>).
+succeeded within T. Writes STEM.md (default research/results/episode_length_<preset>).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
 set_mjx_cpu_flags()
 
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
@@ -76,7 +72,7 @@ def main() -> None:
     stem = Path(args.out or RESULTS / f"episode_length_{cfg.name}")
     stem.parent.mkdir(parents=True, exist_ok=True)
     cols = ["actor", "episodes", *[f"success by step {t} %" for t in horizons]]
-    md = [provenance.header("Success within T control steps", cfg.name),
+    md = [report.header("Success within T control steps", cfg.name),
           f"- run `{root}`: its policy rolled out for {args.steps} steps on the seen split's "
           f"eval bank (seed {cfg.seed}, the final evaluation's episodes), its demonstrations "
           f"recorded in {t_demo}-step episodes; success [Wilson 95 %]", "",

@@ -1,6 +1,6 @@
 """Success against pretraining steps: a run's pretraining replayed to several step counts.
 
-    python experiments/learning_curve.py --run RUN_DIR [--steps 250,500,1000]
+    python research/learning_curve.py --run RUN_DIR [--steps 250,500,1000]
         [--episodes 64] [--work DIR] [--out STEM]
 
 Copies the run's config, demonstrations and text stack into ``--work`` (default a
@@ -10,7 +10,7 @@ a batch is a function of (seed, step) and the learning rate is constant, so the 
 at step s is the one an uninterrupted run of the same config has at s) and rolls each
 policy out, alone, on the run's final evaluation episodes (the seen split's "eval"
 bank, the run's seed and episode length). Writes STEM.md (default
-experiments/results/learning_curve_<preset>.md).
+research/results/learning_curve_<preset>.md).
 """
 
 from __future__ import annotations
@@ -19,11 +19,8 @@ import argparse
 import json
 import math
 import shutil
-import sys
 import tempfile
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 

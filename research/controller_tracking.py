@@ -8,18 +8,15 @@ after the action returns to zero (the integrator's lead; what no action in an
 observation without the commanded pose can account for), and how far a zero action
 leaves the hand from where it was one step earlier at the end (drift).
 
-    python experiments/controller_tracking.py
-writes experiments/results/controller_tracking.md.
+    python research/controller_tracking.py
+writes research/results/controller_tracking.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
@@ -28,8 +25,8 @@ set_mjx_cpu_flags()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-import provenance  # noqa: E402
 
+from svm_jax import report  # noqa: E402
 from svm_jax.config import get_preset  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 
@@ -90,7 +87,7 @@ def main() -> None:
     args = ap.parse_args()
     rows = [r for c in ("hand", "integrator") for r in measure(c, args.on, args.off, args.layouts)]
     cols = list(rows[0])
-    md = [provenance.header("Controller tracking: hand-relative vs integrator", "tiny"),
+    md = [report.header("Controller tracking: hand-relative vs integrator", "tiny"),
           __doc__.split("\n\n")[1].replace("\n", " "), "",
           "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]  # fmt: skip
     md += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]

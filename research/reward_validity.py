@@ -1,6 +1,6 @@
 """Does CoT-RL's reward track the task? CLIPScore against progress and success.
 
-    python experiments/reward_validity.py --run RUN_DIR [--keys 16] [--episodes 64]
+    python research/reward_validity.py --run RUN_DIR [--keys 16] [--episodes 64]
         [--set cotrl.field=V ...] [--out STEM]
 
 From a trained run (its text stack, summarizer and final policy: ``runs.load_policy``):
@@ -24,7 +24,7 @@ measures, e.g. push's gap between the objects' footprints). Per row: Spearman's 
 correlation of CLIPScore with progress and the ROC-AUC of CLIPScore for success against
 failure, each with a 95 % percentile-bootstrap interval over worlds (a world's K
 candidates resampled together) or episodes. Writes STEM.md (default
-experiments/results/reward_validity_<preset>.md).
+research/results/reward_validity_<preset>.md).
 """
 
 from __future__ import annotations

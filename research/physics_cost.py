@@ -1,29 +1,25 @@
 """What one MJX physics step costs, per collision model: candidate pairs and throughput.
 
-    python experiments/physics_cost.py [--batch 1,16] [--steps 20] [--reps 3]
+    python research/physics_cost.py [--batch 1,16] [--steps 20] [--reps 3]
         [--variants hand,arm] [--split seen] [--preset tiny]
 
 For each variant (``EnvConfig.collide``; ``arm`` also restores the previous 6 solver
 iterations; ``cap<k>``: the preset's model with ``max_geom_pairs`` k) it reports the geom pairs MJX lists and collides every substep (before
 and after its ``max_geom_pairs`` cap per collision-function group), the contact slots
 the solver sees, and ``python -m svm_jax.bench env``'s state-mode (physics-only)
-rows at each batch size. Writes experiments/results/physics_cost_<preset>.md / .csv.
+rows at each batch size. Writes research/results/physics_cost_<preset>.md / .csv.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
 
 set_mjx_cpu_flags()
 
 import jax  # noqa: E402
-import provenance  # noqa: E402
 from mujoco.mjx._src import collision_driver  # noqa: E402
 
 from svm_jax import report  # noqa: E402
@@ -66,7 +62,7 @@ def main() -> None:
     ap.add_argument("--split", default="seen")
     ap.add_argument("--preset", default="tiny")
     ap.add_argument(
-        "--out", default="", help="stem (default experiments/results/physics_cost_<preset>)"
+        "--out", default="", help="stem (default research/results/physics_cost_<preset>)"
     )
     args = ap.parse_args()
     names = args.variants.split(",")
@@ -91,7 +87,7 @@ def main() -> None:
     stem = Path(args.out or RESULTS / f"physics_cost_{args.preset}")
     stem.parent.mkdir(parents=True, exist_ok=True)
     cols = list(rows[0])
-    md = [provenance.header("Physics cost per collision model", args.preset),
+    md = [report.header("Physics cost per collision model", args.preset),
           f"- split {args.split}; hand: the hand's capsules and the finger pads collide "
           f"(EnvConfig default), the preset's cap of {get_preset(args.preset).env.max_geom_pairs} pairs per "
           "collision group unless a cap<k> variant sets k; arm: every link's capsule, 6 solver iterations (the "

@@ -1,6 +1,6 @@
 """Where CoT-RL's reward loses the task: in the summarizer's text or in phi.
 
-    python experiments/summarizer_fit.py --run RUN_DIR [--episodes 64] [--hold 16]
+    python research/summarizer_fit.py --run RUN_DIR [--episodes 64] [--hold 16]
         [--variant NAME SECTION.FIELD=V ...] [--out STEM]
 
 The reward is CLIPScore(phi(summary), phi(instruction)). This script separates its two
@@ -20,7 +20,7 @@ stages on a trained run (its demonstrations, text stack and final policy):
   (the reward a summarizer that wrote its targets would give; phi's part alone).
 
 Intervals: 95 % percentile bootstrap over episodes. Writes STEM.md (default
-experiments/results/summarizer_fit_<preset>.md).
+research/results/summarizer_fit_<preset>.md).
 """
 
 from __future__ import annotations

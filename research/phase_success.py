@@ -1,6 +1,6 @@
 """Success after each training phase of a run: its pretraining, DAgger and CoT-RL policies.
 
-    python experiments/phase_success.py --run RUN_DIR [--episodes 64] [--out STEM]
+    python research/phase_success.py --run RUN_DIR [--episodes 64] [--out STEM]
 
 Loads the run's latest checkpoint of each phase that has one (``ckpt/pretrain``,
 ``ckpt/dagger``, ``ckpt/cotrl``) and rolls each policy out, alone, on the run's final
@@ -9,7 +9,7 @@ evaluation batch, through the evaluation's own compiled rollout (``agent.mixed_a
 at beta 0), so the last phase's row is the eval phase's policy row. With a moving
 average of the weights (``train.bc_ema``) the pretraining and DAgger rows come twice:
 the average (the policy the phase hands on) and the last step's weights. Writes STEM.md
-(default experiments/results/phase_success_<preset>.md).
+(default research/results/phase_success_<preset>.md).
 """
 
 from __future__ import annotations
