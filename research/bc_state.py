@@ -533,7 +533,7 @@ def parse(argv=None) -> argparse.Namespace:
         "--control",
         choices=("integrator", "hand"),
         default="integrator",
-        help="env.control: what an action moves (BUILD_NOTES, Control)",
+        help="env.control: what an action moves (BUILD_NOTES, The world)",
     )
     ap.add_argument(
         "--hand-step",

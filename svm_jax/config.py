@@ -73,7 +73,7 @@ class EnvConfig:
     control: str = "integrator"
     """What an action's translation and turn are applied to: hand (the measured hand pose
     each step, so an action means the same motion from the same observation) | integrator
-    (the previous commanded pose, on a TARGET_LEASH leash). BUILD_NOTES.md, "Control",
+    (the previous commanded pose, on a TARGET_LEASH leash). BUILD_NOTES.md, "The world",
     has the measurement behind the default."""
     hand_step: float = 0.02
     """Metres the target moves per unit of a[:3] under ``control="hand"`` (the integrator
@@ -91,7 +91,7 @@ class EnvConfig:
     collide: str = "hand"
     """Which robot geoms collide: hand (the hand's two capsules and the finger pads, as
     MuJoCo Playground's Panda tasks do; the other links pass through objects and table) |
-    arm (every link's capsule). BUILD_NOTES.md, "Physics cost", has the measurement."""
+    arm (every link's capsule). BUILD_NOTES.md, "The world", has the measurement."""
     solver_iterations: int = 5
     """Newton solver iterations per physics step."""
     ls_iterations: int = 8
@@ -230,7 +230,7 @@ class ModelConfig:
     """Fuse the K^2 pair tokens E_P as tokens of their own (eq. 4's X; the paper preset);
     false: only through the object tokens, each of which adds the mean of its pairs. At
     32 px and K = 8 that is 40 fused tokens instead of 104, and a pretraining step 1.7x
-    cheaper on a CPU at the same success (BUILD_NOTES, "The tiny run's time")."""
+    cheaper on a CPU at the same success (BUILD_NOTES, "The world")."""
     pointed_pair: bool = False
     """The object pointers also pool the pose of B relative to A (the pair (A, B)'s pose,
     encoded at ``geometry.hand_features``' fixed scales, near field included): the
@@ -420,7 +420,7 @@ class TrainConfig:
     """Weight of the object pointers' cross-entropy against the task's objects A and B
     (``pretrain.pointer_loss``; 0 = none). Before the pointers the policy's fit did not
     change when each episode got another's instruction: it never learned which object
-    the instruction names (``research/vla_fit.py``, BUILD_NOTES, Training)."""
+    the instruction names (``research/vla_fit.py``, BUILD_NOTES, Policy)."""
     bc_grounding: int = 16
     """Grounding instructions per demonstration: other tasks of its family on the same
     table, phrased as the bank phrases them, on which pretraining also scores the object

@@ -146,7 +146,7 @@ def command(
     pitch are 0 at every step), so a cloned policy's small roll and pitch errors had
     nothing to correct them; they integrated into a tilt that no demonstration visits.
     An MLP fitted to 32 expert episodes (state input) reproduced 0 of them in closed
-    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "Control").
+    loop with six-DoF control, 11 of them upright (BUILD_NOTES.md, "The world").
     """
     tpos = jnp.clip(target_pos + a[:3] * step, ee - TARGET_LEASH, ee + TARGET_LEASH)
     tpos = jnp.clip(tpos, HAND_LO, HAND_HI)

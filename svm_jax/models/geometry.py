@@ -25,7 +25,7 @@ HAND_SCALE = 0.25
 HAND_NEAR = 0.02
 """Metres: the scale of their near-field part, tanh(offset / HAND_NEAR), which resolves
 the last centimetres the expert's grasp and push decisions are made at (a state MLP
-went from 3-6 % to 22-50 % of new layouts with it; BUILD_NOTES, Training)."""
+went from 3-6 % to 22-50 % of new layouts with it; BUILD_NOTES, Policy)."""
 
 
 HAND_FEATURES = 8
