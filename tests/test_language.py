@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from svm_jax.env import language as L
+from svm_jax.env.language import parser
 from svm_jax.env.spec import (
     FAMILIES,
     SEEN_COLORS,
@@ -197,8 +198,8 @@ def test_heldout_vocabulary_never_appears_in_training_text():
 
 def test_heldout_templates_never_match_training_text():
     for text in training_texts(150):
-        for text_part in re.split(r", (?:then|and then|after that) ", L._normalize(text)):
-            styles = {style for _, style, _, _ in L._strict_matches(text_part)}
+        for text_part in re.split(r", (?:then|and then|after that) ", parser._normalize(text)):
+            styles = {style for _, style, _, _ in parser._strict_matches(text_part)}
             assert "heldout" not in styles, text_part
 
 
@@ -207,8 +208,8 @@ def test_heldout_style_uses_heldout_templates():
     for _ in range(100):
         scene = random_scene(rng)
         spec = L.sample_spec(scene, rng)
-        text = L._normalize(L.instruction(spec, scene, "heldout", rng))
-        assert "heldout" in {style for _, style, _, _ in L._strict_matches(text)}, text
+        text = parser._normalize(L.instruction(spec, scene, "heldout", rng))
+        assert "heldout" in {style for _, style, _, _ in parser._strict_matches(text)}, text
 
 
 # --------------------------------------------------------------------------- refer
