@@ -23,6 +23,7 @@ from svm_jax.cotrl import beam
 from svm_jax.data.demos import expert_actor  # noqa: F401 (the upper reference row)
 from svm_jax.env import rollout
 from svm_jax.models.fusion import Gates
+from svm_jax.models.policy import ensemble_carry, ensemble_step  # noqa: F401 (the chunk executors)
 
 
 class TextStack(NamedTuple):
@@ -68,9 +69,9 @@ def policy_actor(
 
     The actor takes the Gaussian mean (CoT-RL samples around it, ``cotrl.beam``). With
     ``model.action_chunk`` H > 1 the mean is the temporal ensemble of the last H chunks'
-    predictions for the step (``ensemble_step``).
+    predictions for the step (``Policy.act``).
     The carry is ((params, table, gates), decoder carry [1, ...], previous action [7],
-    the ensemble's buffers (``ensemble_carry``; empty when H = 1)):
+    the ensemble's buffers (``Policy.init_ensemble(1)``; empty when H = 1)):
     parameters and the instruction table are inputs of the compiled rollout, not
     constants, and the act function is one per graphdef, so another
     checkpoint (a pooled seed) or another bank's table reuses the compiled program.
@@ -86,7 +87,7 @@ def policy_actor(
         inputs,
         policy.init_carry(1),
         jnp.zeros((7,), jnp.float32),
-        ensemble_carry(policy.heads.horizon, policy.heads.action_dim),
+        policy.init_ensemble(1),
     )
     return _policy_act(graphdef), carry0
 
@@ -127,34 +128,6 @@ def stand_in_learner(cfg: Any, n_instructions: int) -> tuple[nnx.GraphDef, Any]:
     return g, policy_actor(g, params, table)[1]
 
 
-def ensemble_carry(h: int, action_dim: int = 7) -> tuple:
-    """``ensemble_step``'s initial carry: (weighted sums [h, A], step []); () for h = 1."""
-    if h == 1:
-        return ()
-    return jnp.zeros((h, action_dim)), jnp.zeros((), jnp.int32)
-
-
-def ensemble_step(pred: jax.Array, carry: tuple, m: float) -> tuple[jax.Array, tuple]:
-    """Execute action chunks: pred [h, A] is this step's prediction of the next h actions.
-
-    m >= 0: temporal ensembling (ACT, Zhao et al. 2023): the action is the weighted mean
-    of the predictions for this step made by the last h steps, one made i steps before
-    the newest weighing exp(m i) (older first, as ACT's exp(-m i) counted from the
-    oldest). m < 0: each chunk runs open loop, a new one every h steps. Returns
-    (action [A], carry); ``ensemble_carry`` gives the first carry.
-    """
-    acc, t = carry
-    h = acc.shape[0]
-    if m < 0:
-        acc = jnp.where(t % h == 0, pred, acc)
-        return acc[t % h], (acc, t + 1)
-    # acc[j]: the sum of the predictions for step t + j, each weighted exp(m * its age)
-    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * jnp.exp(m) + pred
-    age = jnp.arange(h)  # the predictions for step t: ages 0 .. min(t, h - 1)
-    w = jnp.sum(jnp.where(age <= t, jnp.exp(m * age), 0.0))
-    return acc[0] / w, (acc, t + 1)
-
-
 @functools.cache
 def _policy_act(graphdef: nnx.GraphDef) -> rollout.ActFn:
     def act(state, carry, key):
@@ -163,14 +136,9 @@ def _policy_act(graphdef: nnx.GraphDef) -> rollout.ActFn:
         policy = nnx.merge(graphdef, params)
         i = state.info["ep"].index
         obs = jax.tree.map(lambda a: a[None], beam.policy_obs(state.obs))
-        x = policy.encode(obs, table.tokens[i][None], table.mask[i][None], gates, prev[None])
-        dec, out = policy.step(dec, x)
-        a = out.mean[0]
-        if out.chunk is not None:
-            pred = jnp.concatenate([out.mean, out.chunk[0]], axis=0)  # [H, 7]
-            a, ens = ensemble_step(pred, ens, policy.heads.ensemble)
-        a = jnp.clip(a, -1.0, 1.0)
-        return a, ((params, table, gates), dec, a, ens)
+        a, dec, ens, _ = policy.act(dec, ens, obs, table.tokens[i][None], table.mask[i][None],
+                                    gates, prev[None])  # fmt: skip
+        return a[0], ((params, table, gates), dec, a[0], ens)
 
     return act
 

@@ -374,3 +374,36 @@ def test_pointed_pair_pools_the_pose_of_b_relative_to_a_and_gates_remove_it(inpu
     flat = jnp.broadcast_to(jnp.asarray(ab, jnp.float32)[:, None, None], pair.shape)
     np.testing.assert_allclose(np.asarray(step(flat)[0]), np.asarray(x), rtol=1e-4, atol=1e-5)
     assert not np.allclose(np.asarray(step(flat + 1.0)[0]), np.asarray(x))
+
+
+def test_act_over_worlds_is_each_worlds_temporal_ensemble():
+    """Policy.act, the step every closed-loop actor runs, on 2 worlds at once: each world's
+    action is the temporal ensemble (``ensemble_step``) of its own predictions, equal to
+    acting in that world alone; with action_chunk 1 it is the clipped Gaussian mean."""
+    from svm_jax.agent import ensemble_carry, ensemble_step
+
+    cfg = replace(CFG, model=replace(CFG.model, action_chunk=3, chunk_ensemble=0.5))
+    policy = build(cfg, fast_rngs(0))
+    tokens, tmask = random_text(4, cfg, 2)
+    g, prev = Gates.make(), jnp.zeros((2, 7))
+    carry, ens = policy.init_carry(2), policy.init_ensemble(2)
+    solo = [(policy.init_carry(1), ensemble_carry(3)) for _ in range(2)]
+    for t in range(3):
+        obs = random_obs(10 + t, cfg, (2,))
+        a, carry, ens, out = policy.act(carry, ens, obs, tokens, tmask, g, prev)
+        assert a.shape == (2, 7) and float(jnp.abs(a).max()) <= 1.0
+        for w in range(2):
+            one = jax.tree.map(lambda x, w=w: x[w : w + 1], obs)
+            dec, o = policy.observe(solo[w][0], one, tokens[w : w + 1], tmask[w : w + 1], g,
+                                    prev[w : w + 1])  # fmt: skip
+            pred = jnp.concatenate([o.mean, o.chunk[0]], axis=0)
+            want, e = ensemble_step(pred, solo[w][1], 0.5)
+            solo[w] = (dec, e)
+            np.testing.assert_allclose(a[w], jnp.clip(want, -1, 1), rtol=1e-4, atol=1e-5)
+        prev = a
+    plain = build(CFG, fast_rngs(0))
+    obs = random_obs(20, CFG, (2,))
+    a, _, ens1, out = plain.act(plain.init_carry(2), plain.init_ensemble(2), obs, tokens,
+                                tmask, g, jnp.zeros((2, 7)))  # fmt: skip
+    assert ens1 == ()
+    np.testing.assert_array_equal(a, jnp.clip(out.mean, -1, 1))

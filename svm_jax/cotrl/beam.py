@@ -116,8 +116,7 @@ def _search(
         key, d = xs
         policy = nnx.merge(graphdef, params)
         obs = observe(world)
-        x = policy.encode(obs, tt, tm, gates, prev)
-        carry, out = policy.step(carry, x)
+        carry, out = policy.observe(carry, obs, tt, tm, gates, prev)
         log_std = floor_log_std(out.log_std, min_log_std)
         acts, logp = jax.vmap(expand, in_axes=(0, 0, 0, None, None))(
             jax.random.split(key, k), out.mean, log_std, samples, include_mean
@@ -272,7 +271,7 @@ def sequence_log_prob(
         carry, prev = c
         o, a = xs
         policy = nnx.merge(graphdef, params)
-        carry, out = policy.step(carry, policy.encode(o, tt, tm, gates, prev))
+        carry, out = policy.observe(carry, o, tt, tm, gates, prev)
         log_std = floor_log_std(out.log_std, min_log_std)
         rec = (gaussian_log_prob(out.mean, log_std, a), out.value, entropy(log_std))
         return (carry, a), rec

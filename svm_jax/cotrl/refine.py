@@ -167,9 +167,8 @@ def make_refined_rollout(
                 state, dec, prev, alive = c
                 i = state.info["ep"].index
                 obs = jax.tree.map(lambda x: x[None], policy_obs(state.obs))
-                x = policy.encode(obs, frozen.text_tokens[i][None], frozen.text_mask[i][None],
-                                  gates, prev[None])  # fmt: skip
-                dec, _ = policy.step(dec, x)
+                dec, _ = policy.observe(dec, obs, frozen.text_tokens[i][None],
+                                        frozen.text_mask[i][None], gates, prev[None])  # fmt: skip
                 nxt, alive = freeze_metrics(state, env.step(state, a), alive)
                 return (nxt, dec, a, alive), None
 

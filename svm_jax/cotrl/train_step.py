@@ -2,8 +2,8 @@
 
     rollout -> beam search -> quantize -> summarize -> reward -> PPO update
 
-1. B worlds are reset and the policy drives them for ``rollout_steps`` (mean
-   actions) to an observation O_t, carrying its decoder state.
+1. B worlds are reset and the policy drives them for ``rollout_steps`` (``Policy.act``,
+   as in evaluation) to an observation O_t, carrying its decoder state.
 2. From each O_t, ``beam.beam_search_env`` proposes K candidates of horizon T,
    executed in K batched MJX copies of that world.
 3. ``quantize.quantize_runs`` turns each candidate into merged symbols.
@@ -235,16 +235,16 @@ def _gated_fns(cfg, env, policy_graphdef, sum_graphdef, phi_graphdef, tx, mesh=N
         policy = nnx.merge(policy_graphdef, params)
 
         def body(cr, _):
-            states, carry, prev = cr
-            x = policy.encode(beam.policy_obs(states.obs), tt, tm, gates, prev)
-            carry, out = policy.step(carry, x)
-            a = jnp.clip(out.mean, -1.0, 1.0)
-            return (jax.vmap(env.step)(states, a), carry, a), None
+            states, carry, prev, ens = cr
+            a, carry, ens, _ = policy.act(carry, ens, beam.policy_obs(states.obs), tt, tm,
+                                          gates, prev)  # fmt: skip
+            return (jax.vmap(env.step)(states, a), carry, a, ens), None
 
         c0 = (states, policy.init_carry(b), jnp.zeros((b, 7), jnp.float32))
         if c.rollout_steps == 0:  # no second copy of the physics step in the program
             return c0
-        (states, carry, prev), _ = jax.lax.scan(body, c0, None, c.rollout_steps)
+        (states, carry, prev, _), _ = jax.lax.scan(body, (*c0, policy.init_ensemble(b)), None,
+                                                   c.rollout_steps)  # fmt: skip
         return states, carry, prev
 
     def propose(params, key, states, tt, tm, carry, prev, gates):

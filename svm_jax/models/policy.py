@@ -6,10 +6,14 @@ Functional use (DESIGN.md): build once, ``nnx.split`` at the jit boundary,
     graphdef, params = nnx.split(build(cfg, nnx.Rngs(0)))
 
     @jax.jit
-    def act(params, carry, obs, text_tokens, text_mask, gates, prev_action):
+    def act(params, carry, ens, obs, text_tokens, text_mask, gates, prev_action):
         policy = nnx.merge(graphdef, params)
-        x = policy.encode(obs, text_tokens, text_mask, gates, prev_action)  # [B, d]
-        return policy.step(carry, x)  # carry, PolicyOut([B, 7], [B, 7], [B])
+        # action [B, 7] (the mean, or the chunk ensemble), carry, ens, PolicyOut [B]
+        return policy.act(carry, ens, obs, text_tokens, text_mask, gates, prev_action)
+
+``Policy.act`` is what every closed-loop actor executes (``init_carry(B)`` and
+``init_ensemble(B)`` start it); ``Policy.observe`` (encode + step) gives the action
+distribution that beam search samples from.
 
 Training runs ``encode_sequence`` (or ``jax.vmap(policy.encode, 1, 1)``) over
 time, then ``forward_sequence`` (parallel scan / full attention).
@@ -312,6 +316,67 @@ class Policy(nnx.Module):
         """One control step (recurrent Mamba / KV cache). x: [B, d] -> (carry, PolicyOut [B])."""
         carry, y = self.decoder.step(carry, x)
         return carry, self.heads_out(y)
+
+    def observe(
+        self, carry: Any, obs: Any, text_tokens: jax.Array, text_mask: jax.Array,
+        gates: Gates, prev_action: jax.Array,
+    ) -> tuple[Any, PolicyOut]:  # fmt: skip
+        """One control step from an observation: ``encode`` then ``step``. obs: [B, ...];
+        text [B, L, d_text], [B, L]; prev_action [B, 7] -> (carry, PolicyOut [B]). Beam
+        search samples from the distribution; ``act`` executes its action."""
+        return self.step(carry, self.encode(obs, text_tokens, text_mask, gates, prev_action))
+
+    def init_ensemble(self, batch: int) -> Any:
+        """``act``'s chunk-ensemble buffers for [B] worlds (``ensemble_carry`` per world;
+        () when ``model.action_chunk`` is 1)."""
+        e = ensemble_carry(self.heads.horizon, self.heads.action_dim)
+        return jax.tree.map(lambda a: jnp.broadcast_to(a, (batch, *a.shape)), e)
+
+    def act(
+        self, carry: Any, ens: Any, obs: Any, text_tokens: jax.Array, text_mask: jax.Array,
+        gates: Gates, prev_action: jax.Array,
+    ) -> tuple[jax.Array, Any, Any, PolicyOut]:  # fmt: skip
+        """The action the policy executes at a control step, for [B] worlds: the Gaussian
+        mean, or with ``model.action_chunk`` H > 1 the temporal ensemble of the last H
+        predictions for the step (``ensemble_step``), clipped to [-1, 1]. Every closed-loop
+        actor runs this (the evaluation's and DAgger's ``agent.policy_actor``, CoT-RL's
+        prefix rollout). ens: ``init_ensemble(B)`` on the first step.
+        Returns (action [B, 7], carry, ens, PolicyOut [B])."""
+        carry, out = self.observe(carry, obs, text_tokens, text_mask, gates, prev_action)
+        a = out.mean
+        if out.chunk is not None:
+            pred = jnp.concatenate([out.mean[:, None], out.chunk], axis=1)  # [B, H, 7]
+            m = self.heads.ensemble
+            a, ens = jax.vmap(lambda p, e: ensemble_step(p, e, m))(pred, ens)
+        return jnp.clip(a, -1.0, 1.0), carry, ens, out
+
+
+def ensemble_carry(h: int, action_dim: int = 7) -> tuple:
+    """``ensemble_step``'s initial carry: (weighted sums [h, A], step []); () for h = 1."""
+    if h == 1:
+        return ()
+    return jnp.zeros((h, action_dim)), jnp.zeros((), jnp.int32)
+
+
+def ensemble_step(pred: jax.Array, carry: tuple, m: float) -> tuple[jax.Array, tuple]:
+    """Execute action chunks: pred [h, A] is this step's prediction of the next h actions.
+
+    m >= 0: temporal ensembling (ACT, Zhao et al. 2023): the action is the weighted mean
+    of the predictions for this step made by the last h steps, one made i steps before
+    the newest weighing exp(m i) (older first, as ACT's exp(-m i) counted from the
+    oldest). m < 0: each chunk runs open loop, a new one every h steps. Returns
+    (action [A], carry); ``ensemble_carry`` gives the first carry.
+    """
+    acc, t = carry
+    h = acc.shape[0]
+    if m < 0:
+        acc = jnp.where(t % h == 0, pred, acc)
+        return acc[t % h], (acc, t + 1)
+    # acc[j]: the sum of the predictions for step t + j, each weighted exp(m * its age)
+    acc = jnp.concatenate([acc[1:], jnp.zeros_like(acc[:1])]) * jnp.exp(m) + pred
+    age = jnp.arange(h)  # the predictions for step t: ages 0 .. min(t, h - 1)
+    w = jnp.sum(jnp.where(age <= t, jnp.exp(m * age), 0.0))
+    return acc[0] / w, (acc, t + 1)
 
 
 def build(cfg: Config, rngs: nnx.Rngs) -> Policy:
