@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import json
 import math
 import os
 import platform
@@ -53,7 +52,6 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax import sweep  # noqa: E402
 from svm_jax.agent import instruction_table, reference_actor  # noqa: E402
 from svm_jax.data import demos as demos_lib  # noqa: E402
@@ -61,7 +59,7 @@ from svm_jax.env import bank as bank_lib  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
 from svm_jax.report import ci95, fmt, fmt_rate, rate_ci  # noqa: E402
-from svm_jax.runs import load_summarizer, load_text  # noqa: E402
+from svm_jax.runs import load_config, load_summarizer, load_text  # noqa: E402
 
 GATED = {  # name -> gates; trained together in one vmap
     "Full model": Gates.make(),
@@ -321,12 +319,12 @@ def main(argv: list[str] | None = None) -> None:
                     help="override the run's stored config (e.g. cotrl.entropy_coef=0.0)")  # fmt: skip
     args = ap.parse_args(argv)
     run_dir = Path(args.run or f"runs/{args.preset}")
-    if not (run_dir / "config.json").exists():
-        raise SystemExit(f"ablations: {run_dir}/config.json does not exist: run "
-                         f"`python -m svm_jax.train --preset {args.preset} --run {run_dir} "
-                         f"--phases demos,text,summarizer` first (or pass --run)")  # fmt: skip
-    cfg = config_lib.from_dict(json.loads((run_dir / "config.json").read_text()))
-    cfg = config_lib.apply_overrides(cfg, args.set)
+    try:
+        cfg = load_config(run_dir, args.set)
+    except FileNotFoundError as e:
+        raise SystemExit(f"ablations: {e}: run `python -m svm_jax.train --preset {args.preset} "
+                         f"--run {run_dir} --phases demos,text,summarizer` first (or pass --run)"
+                         ) from None  # fmt: skip
     if cfg.name != args.preset:
         raise SystemExit(f"ablations: {run_dir} is a {cfg.name!r} run, not {args.preset!r}")
     steps = args.bc_steps or cfg.train.bc_steps

@@ -19,7 +19,6 @@ Writes STEM.md (default experiments/results/best_of_k_<preset>.md).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -31,7 +30,6 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.bench.train_step import best_of_k_row  # noqa: E402
 from svm_jax.cotrl import refine, train_step  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
@@ -73,10 +71,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
     run = Path(args.run)
-    if not (run / "config.json").exists():
-        raise SystemExit(f"best_of_k: {run / 'config.json'} does not exist")
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
-    cfg = config_lib.apply_overrides(cfg, args.set)
+    try:
+        cfg = runs.load_config(run, args.set)
+    except FileNotFoundError as e:
+        raise SystemExit(f"best_of_k: {e}") from None
     episodes = args.episodes or cfg.train.eval_episodes
     text = runs.load_text(run, cfg)
     g, params = runs.load_policy(run, cfg)

@@ -20,7 +20,6 @@ first and the last steps. Writes one markdown file with a generated provenance h
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -32,12 +31,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from svm_jax import agent  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.cotrl import train_step  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.report import ci95, fmt_rate, header, paired_bootstrap  # noqa: E402
-from svm_jax.runs import cotrl_context, load_text  # noqa: E402
+from svm_jax.runs import cotrl_context, load_config, load_text  # noqa: E402
 
 
 def success_on(env, table, variant, cfg, graphdef, episodes: int):
@@ -55,8 +53,7 @@ def success_on(env, table, variant, cfg, graphdef, episodes: int):
 
 
 def measure(run_dir: Path, steps: list[int], seeds: list[int], episodes: int, overrides):
-    cfg = config_lib.from_dict(json.loads((run_dir / "config.json").read_text()))
-    cfg = config_lib.apply_overrides(cfg, overrides)
+    cfg = load_config(run_dir, overrides)
     text = load_text(run_dir, cfg)
     ctx = cotrl_context(run_dir, cfg, text)
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")

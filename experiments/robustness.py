@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import sys
 import tempfile
 import time
@@ -60,17 +59,14 @@ class RecordingEvaluator(evaluate.Evaluator):
 
 def load(run: Path, runs: list[str], which: str):
     """(cfg, text, policies) of a run directory; SystemExit with a clear message on errors."""
-    from svm_jax.runs import TrainingError, load_policy, load_text
+    from svm_jax.runs import TrainingError, load_config, load_policy, load_text
 
-    if not run.is_dir():
-        raise SystemExit(f"robustness: --run {run}: no such run directory")
-    f = run / "config.json"
-    if not f.exists():
-        raise SystemExit(f"robustness: --run {run}: {f} does not exist (not a run directory)")
     try:
-        cfg = config_lib.from_dict(json.loads(f.read_text()))
+        cfg = load_config(run)
         text = load_text(run, cfg)
         policies = [load_policy(Path(r), cfg, which) for r in [run, *runs]]
+    except FileNotFoundError as e:
+        raise SystemExit(f"robustness: --run {e}") from None
     except (TrainingError, config_lib.ConfigError) as e:
         raise SystemExit(f"robustness: {e}") from None
     return cfg, text, policies

@@ -23,12 +23,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax import pretrain  # noqa: E402
 from svm_jax.agent import instruction_table  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
-from svm_jax.runs import load_policy, load_text  # noqa: E402
+from svm_jax.runs import load_config, load_policy, load_text  # noqa: E402
 
 
 def main() -> None:
@@ -39,7 +38,7 @@ def main() -> None:
     ap.add_argument("--window", type=int, default=32)
     args = ap.parse_args()
     run = Path(args.run)
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    cfg = load_config(run)
     text = load_text(run, cfg)
     g, params = load_policy(run, cfg, phases=("pretrain",))
     data, meta = demos.load(run / "demos")

@@ -38,10 +38,9 @@ set_mjx_cpu_flags()  # before jax is imported
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.cotrl import train_step  # noqa: E402
 from svm_jax.report import ci95  # noqa: E402
-from svm_jax.runs import cotrl_context, load_text  # noqa: E402
+from svm_jax.runs import cotrl_context, load_config, load_text  # noqa: E402
 
 CURVE = ("clip_score", "entropy", "approx_kl", "clip_fraction", "grad_norm")
 """Training-step metrics recorded per step (the row's "train" curves)."""
@@ -68,8 +67,7 @@ def measure(
     run: Path, seeds: list[int], steps: int, eval_keys: int, overrides: list[str], fixed: bool
 ):
     """Yields one dict per seed (see the module docstring)."""
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
-    cfg = config_lib.apply_overrides(cfg, overrides)
+    cfg = load_config(run, overrides)
     text = load_text(run, cfg)
     ctx = cotrl_context(run, cfg, text, phases=("pretrain",))
     params0, frozen, tx, step, score = (

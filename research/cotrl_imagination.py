@@ -37,19 +37,18 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.agent import instruction_table  # noqa: E402
 from svm_jax.cotrl import beam, ppo, refine, reward, train_step  # noqa: E402
 from svm_jax.cotrl import quantize as q  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
-from svm_jax.runs import load_policy, load_summarizer, load_text  # noqa: E402
+from svm_jax.runs import load_config, load_policy, load_summarizer, load_text  # noqa: E402
 
 B = K = S = 8
 
 
 def setup(run: Path):
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    cfg = load_config(run)
     text = load_text(run, cfg)
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed)
     g, p0 = load_policy(run, cfg, phases=("pretrain",))

@@ -15,7 +15,6 @@ succeeded within T. Writes STEM.md (default research/results/episode_length_<pre
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from svm_jax.xla_flags import set_mjx_cpu_flags  # noqa: E402
@@ -25,7 +24,6 @@ set_mjx_cpu_flags()
 import numpy as np  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 
@@ -48,7 +46,7 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     root = Path(args.run)
-    cfg = config_lib.from_dict(json.loads((root / "config.json").read_text()))
+    cfg = runs.load_config(root)
     horizons = sorted({*range(64, args.steps, 16), args.steps})
     text = runs.load_text(root, cfg)
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")

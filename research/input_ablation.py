@@ -28,7 +28,6 @@ parameters are carry inputs), so they share its program. Per row: success [Wilso
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -44,7 +43,6 @@ from flax import nnx  # noqa: E402
 from phase_success import roll, trained_as  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
 
@@ -88,11 +86,10 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     run = Path(args.run)
-    if not (run / "config.json").exists():
-        raise SystemExit(
-            f"input_ablation: {run / 'config.json'} does not exist (train the run first)"
-        )
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    try:
+        cfg = runs.load_config(run, ())
+    except FileNotFoundError as e:
+        raise SystemExit(f"input_ablation: {e}") from None
     episodes = args.episodes or cfg.train.eval_episodes
     text = runs.load_text(run, cfg)
     g, params = runs.load_policy(run, cfg)

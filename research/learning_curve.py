@@ -28,7 +28,6 @@ set_mjx_cpu_flags()
 
 
 from svm_jax import agent, report, runs, train  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 
@@ -73,7 +72,7 @@ def main() -> None:
     steps = sorted(int(x) for x in args.steps.split(","))
     work = Path(args.work or tempfile.mkdtemp(prefix="learning_curve_"))
     prepare(run, work)
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    cfg = runs.load_config(run)
     text = runs.load_text(run, cfg)
     env = tabletop.make("seen", cfg=cfg.env, seed=cfg.seed, role="eval")
     table = agent.instruction_table(text, env.bank.instructions, cfg.text.max_len)

@@ -27,7 +27,6 @@ set_mjx_cpu_flags()
 
 
 from svm_jax import agent, report, runs  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import expert as expert_lib  # noqa: E402
 from svm_jax.env import rollout, tabletop  # noqa: E402
@@ -69,9 +68,10 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     run = Path(args.run)
-    if not (run / "config.json").exists():
-        raise SystemExit(f"phase_success: {run / 'config.json'} does not exist")
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    try:
+        cfg = runs.load_config(run, ())
+    except FileNotFoundError as e:
+        raise SystemExit(f"phase_success: {e}") from None
     episodes = args.episodes or cfg.train.eval_episodes
     trained = [ph for ph in PHASES if (run / "ckpt" / ph / "latest").exists()]
     if not trained:

@@ -30,7 +30,6 @@ research/results/reward_validity_<preset>.md).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -48,7 +47,6 @@ from phase_success import trained_as  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from svm_jax import agent, report, runs  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.cotrl import refine, reward, train_step  # noqa: E402
 from svm_jax.cotrl import summarizer as sm  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
@@ -217,10 +215,10 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     run = Path(args.run)
-    if not (run / "config.json").exists():
-        raise SystemExit(f"reward_validity: {run / 'config.json'} does not exist")
-    cfg = config_lib.from_dict(json.loads((run / "config.json").read_text()))
-    cfg = config_lib.apply_overrides(cfg, args.set)
+    try:
+        cfg = runs.load_config(run, args.set)
+    except FileNotFoundError as e:
+        raise SystemExit(f"reward_validity: {e}") from None
     text = runs.load_text(run, cfg)
     g, params = runs.load_policy(run, cfg)
     actors = tuple(a[0] for a in ACTORS) if args.episodes > 0 else ()

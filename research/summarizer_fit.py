@@ -26,7 +26,6 @@ research/results/summarizer_fit_<preset>.md).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -140,9 +139,10 @@ def main() -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args()
     run = Path(args.run)
-    if not (run / "config.json").exists():
-        raise SystemExit(f"summarizer_fit: {run / 'config.json'} does not exist")
-    base = config_lib.from_dict(json.loads((run / "config.json").read_text()))
+    try:
+        base = runs.load_config(run, ())
+    except FileNotFoundError as e:
+        raise SystemExit(f"summarizer_fit: {e}") from None
     variants = [(v[0], v[1:]) for v in args.variant] or [("run's config", [])]
     text = runs.load_text(run, base)
     data, meta = demos.load(run / "demos")

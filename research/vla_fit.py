@@ -31,7 +31,6 @@ Writes one markdown file with a generated provenance header.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 from pathlib import Path
 
@@ -46,14 +45,13 @@ import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from svm_jax import agent  # noqa: E402
-from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.data import demos  # noqa: E402
 from svm_jax.env import tabletop  # noqa: E402
 from svm_jax.models.fusion import Gates  # noqa: E402
 from svm_jax.models.policy import POLICY_OBS  # noqa: E402
 from svm_jax.pretrain import stored_obs  # noqa: E402
 from svm_jax.report import fmt_rate  # noqa: E402
-from svm_jax.runs import load_policy, load_text  # noqa: E402
+from svm_jax.runs import load_config, load_policy, load_text  # noqa: E402
 
 SLICE = 32
 
@@ -123,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
     root = Path(args.run)
-    cfg = config_lib.from_dict(json.loads((root / "config.json").read_text()))
+    cfg = load_config(root)
     text = load_text(root, cfg)
     phases = (args.phase,) if args.phase else ("cotrl", "dagger", "pretrain")
     g, params = load_policy(root, cfg, phases=phases)

@@ -304,7 +304,7 @@ def write_gif(path: Path, frames: np.ndarray, size: int = 128) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from svm_jax.runs import TrainingError, load_policy, load_text
+    from svm_jax.runs import TrainingError, load_config, load_policy, load_text
 
     ap = argparse.ArgumentParser(
         prog="python -m svm_jax.evaluate", description=__doc__.split("\n\n")[0]
@@ -323,12 +323,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"evaluate {args.run} (compile cache {cache or 'off'})", flush=True)
     root = Path(args.run)
     try:
-        f = root / "config.json"
-        if not f.exists():
-            raise TrainingError(f"--run {root}: {f} does not exist (not a run directory)")
-        cfg = config_lib.from_dict(json.loads(f.read_text()))
+        cfg = load_config(root)
         text = load_text(root, cfg)
         policies = [load_policy(Path(r), cfg, args.which) for r in [args.run, *args.runs]]
+    except FileNotFoundError as e:
+        raise SystemExit(f"evaluate: --run {e}") from None
     except (TrainingError, config_lib.ConfigError) as e:
         raise SystemExit(f"evaluate: {e}") from None
     ev = Evaluator(cfg, text, policies, args.episodes or cfg.train.eval_episodes)

@@ -7,16 +7,33 @@ the missing file or phase.
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
 from flax import nnx
 
+from svm_jax import config as config_lib
 from svm_jax.config import Config
 
 
 class TrainingError(RuntimeError):
     """A run that cannot go on (NaN loss, missing inputs); the message names phase and step."""
+
+
+def load_config(run_root: Path | str, overrides: Sequence[str] = ()) -> Config:
+    """A run directory's config (its ``config.json``, written by the train command), with
+    ``section.field=V`` overrides applied. FileNotFoundError names the missing directory
+    or file; ``config.ConfigError`` a bad field or value."""
+    root = Path(run_root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such run directory")
+    f = root / "config.json"
+    if not f.is_file():
+        raise FileNotFoundError(f"{f} does not exist (not a run directory)")
+    cfg = config_lib.from_dict(json.loads(f.read_text()))
+    return config_lib.apply_overrides(cfg, list(overrides))
 
 
 def load_text(run_root: Path, cfg: Config):

@@ -60,7 +60,7 @@ from flax import nnx  # noqa: E402
 from svm_jax import compile_stats, report, sharding  # noqa: E402
 from svm_jax import config as config_lib  # noqa: E402
 from svm_jax.config import Config  # noqa: E402
-from svm_jax.runs import TrainingError, load_text, stand_in  # noqa: E402
+from svm_jax.runs import TrainingError, load_config, load_text, stand_in  # noqa: E402
 
 PHASES = ("text", "demos", "summarizer", "pretrain", "dagger", "cotrl", "eval")
 HOST_PHASES = ("text", "demos", "summarizer", "eval")
@@ -135,10 +135,10 @@ def resolve(args: argparse.Namespace) -> tuple[Config, Path]:
     ]
     if args.resume:
         root = Path(args.resume)
-        f = root / "config.json"
-        if not f.exists():
-            raise TrainingError(f"--resume {root}: {f} does not exist (not a run directory)")
-        cfg = config_lib.from_dict(json.loads(f.read_text()))
+        try:
+            cfg = load_config(root)
+        except FileNotFoundError as e:
+            raise TrainingError(f"--resume {e}") from None
         placement = [o for o in overrides if o.startswith("mesh.")]  # never changes results
         if len(placement) < len(overrides) or args.seed is not None:
             raise config_lib.ConfigError(

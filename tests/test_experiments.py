@@ -415,7 +415,7 @@ def test_phase_success_names_what_the_run_lacks(tmp_path, monkeypatch):
 
     mod = _script("phase_success")
     monkeypatch.setattr(sys, "argv", ["phase_success.py", "--run", str(tmp_path / "nope")])
-    with pytest.raises(SystemExit, match="config.json does not exist"):
+    with pytest.raises(SystemExit, match="nope: no such run directory"):
         mod.main()
     (tmp_path / "config.json").write_text(json.dumps(config_lib.to_dict(config_lib.TINY)))
     monkeypatch.setattr(sys, "argv", ["phase_success.py", "--run", str(tmp_path)])
@@ -461,3 +461,20 @@ def test_input_ablation_blanks_only_the_pixels_statistics_of_a_copy():
         want = ia.BLANK_STD if pixels else 0.0
         np.testing.assert_array_equal(np.asarray(flat_blank[path][...]), want, err_msg=str(path))
         np.testing.assert_array_equal(np.asarray(v[...]), 0.0)  # the given params unchanged
+
+
+def test_load_config_names_what_is_missing_and_applies_overrides(tmp_path):
+    """runs.load_config, the one reader of a run's config.json: a missing directory or
+    file is named, overrides apply, a bad field is a ConfigError naming it."""
+    from svm_jax import config as config_lib
+    from svm_jax.runs import load_config
+
+    with pytest.raises(FileNotFoundError, match="nope: no such run directory"):
+        load_config(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="config.json does not exist"):
+        load_config(tmp_path)
+    (tmp_path / "config.json").write_text(json.dumps(config_lib.to_dict(config_lib.TINY)))
+    cfg = load_config(tmp_path, ["cotrl.rollout_steps=48"])
+    assert cfg.cotrl.rollout_steps == 48 and cfg.name == "tiny"
+    with pytest.raises(config_lib.ConfigError, match="cotrl.nope"):
+        load_config(tmp_path, ["cotrl.nope=1"])
