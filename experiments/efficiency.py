@@ -22,10 +22,7 @@ JSON row) and ``efficiency_<preset>_runtime.png`` / ``_memory.png`` under ``--ou
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
-import io
-import json
 import sys
 import time
 from pathlib import Path
@@ -49,14 +46,9 @@ COLUMNS = ["decoder", "mode", "horizon", "batch", "ms_per_step", "ms_per_sequenc
 
 def measure(preset: str, horizons: list[int], batches: list[int], warmup: int = 3,
             reps: int = 3, max_gb: float = 6.0) -> list[dict]:  # fmt: skip
-    """The JSON rows of ``svm_jax.bench decoder`` for both decoders, both modes."""
-    argv = ["--preset", preset, "--horizons", ",".join(map(str, horizons)),
-            "--batch", ",".join(map(str, batches)), "--decoders", "mamba,transformer",
-            "--warmup", str(warmup), "--reps", str(reps), "--max-gb", str(max_gb)]  # fmt: skip
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        bench_decoder.main(argv)
-    return [json.loads(line) for line in buf.getvalue().splitlines() if line.startswith("{")]
+    """The rows of ``svm_jax.bench decoder`` for both decoders, both modes."""
+    return bench_decoder.rows(preset, tuple(horizons), tuple(batches), ("mamba", "transformer"),
+                              warmup, reps, max_gb)  # fmt: skip
 
 
 def _cell(r: dict) -> str:

@@ -109,6 +109,41 @@ def bench_sequence(graphdef, state, batch: int, horizon: int, d: int, reps: int,
     return {"ms_per_sequence": 1e3 * statistics.median(times)} | mem
 
 
+def rows(preset: str = "tiny", horizons=(10, 100, 1000), batches=(1, 64),
+         decoders=("mamba", "transformer"), warmup: int = 3, reps: int = 3,
+         max_gb: float = 6.0, sequence: bool = True, scan_chunk: int | None = None,
+         emit=None) -> list[dict]:  # fmt: skip
+    """One dict per (decoder, horizon, batch, mode): the recurrent step's ms per control
+    step and, unless ``sequence`` is off, the parallel forward's ms per sequence, each with
+    compiled and device peak memory. ``emit(row)`` is called as each row is measured."""
+    base = get_preset(preset)
+    d = base.model.d_model
+    dev = jax.devices()[0]
+    out = []
+    for decoder in decoders:
+        for horizon in horizons:
+            model_cfg = replace(base.model, decoder=decoder, max_horizon=horizon)
+            if scan_chunk is not None:
+                model_cfg = replace(model_cfg, scan_chunk=scan_chunk)
+            cfg = replace(base, model=model_cfg)
+            graphdef, state = nnx.split(make_decoder(cfg, fast_rngs(0)))
+            for batch in batches:
+                row = {"bench": "decoder", "preset": preset, "decoder": decoder,
+                       "horizon": horizon, "batch": batch, "d_model": d,
+                       "layers": model_cfg.decoder_layers, "scan_chunk": model_cfg.scan_chunk,
+                       "device": dev.device_kind, "platform": dev.platform}  # fmt: skip
+                res = bench_step(graphdef, state, batch, horizon, d, warmup)
+                new = [row | {"mode": "step"} | res | device_peak()]
+                if sequence:
+                    res = bench_sequence(graphdef, state, batch, horizon, d, reps, max_gb)
+                    new.append(row | {"mode": "sequence"} | res | device_peak())
+                for r in new:
+                    out.append(r)
+                    if emit is not None:
+                        emit(r)
+    return out
+
+
 def main(argv: list[str]) -> None:
     p = argparse.ArgumentParser(prog="python -m svm_jax.bench decoder")
     p.add_argument("--preset", default="tiny")
@@ -121,35 +156,10 @@ def main(argv: list[str]) -> None:
     p.add_argument("--no-sequence", action="store_true", help="skip the sequence forward")
     p.add_argument("--scan-chunk", type=int, default=None, help="override ModelConfig.scan_chunk")
     args = p.parse_args(argv)
-    base = get_preset(args.preset)
-    d = base.model.d_model
-    dev = jax.devices()[0]
-    for decoder in args.decoders.split(","):
-        for horizon in (int(h) for h in args.horizons.split(",")):
-            model_cfg = replace(base.model, decoder=decoder, max_horizon=horizon)
-            if args.scan_chunk is not None:
-                model_cfg = replace(model_cfg, scan_chunk=args.scan_chunk)
-            cfg = replace(base, model=model_cfg)
-            graphdef, state = nnx.split(make_decoder(cfg, fast_rngs(0)))
-            for batch in (int(b) for b in args.batch.split(",")):
-                row = {
-                    "bench": "decoder",
-                    "preset": args.preset,
-                    "decoder": decoder,
-                    "horizon": horizon,
-                    "batch": batch,
-                    "d_model": d,
-                    "layers": model_cfg.decoder_layers,
-                    "scan_chunk": model_cfg.scan_chunk,
-                    "device": dev.device_kind,
-                    "platform": dev.platform,
-                }
-                res = bench_step(graphdef, state, batch, horizon, d, args.warmup)
-                print(json.dumps(row | {"mode": "step"} | res | device_peak()), flush=True)
-                if args.no_sequence:
-                    continue
-                res = bench_sequence(graphdef, state, batch, horizon, d, args.reps, args.max_gb)
-                print(json.dumps(row | {"mode": "sequence"} | res | device_peak()), flush=True)
+    ints = lambda text: tuple(int(x) for x in text.split(","))
+    rows(args.preset, ints(args.horizons), ints(args.batch), tuple(args.decoders.split(",")),
+         args.warmup, args.reps, args.max_gb, not args.no_sequence, args.scan_chunk,
+         emit=lambda r: print(json.dumps(r), flush=True))  # fmt: skip
 
 
 def peak_mib(res: dict) -> str:
