@@ -257,8 +257,15 @@ def table3(cfg: Config) -> list[dict]:
 # --------------------------------------------------------------------------- plots, GIF
 
 
+CURVE_MIN_POINTS = 5
+"""A metric with fewer logged points than this is a table (curves.md), not a curve."""
+
+
 def plot_curves(run_root: Path) -> Path | None:
-    """Learning curves (loss per phase, CoT-RL CLIPScore) from metrics.jsonl -> curves.png."""
+    """Learning curves (loss per phase, CoT-RL CLIPScore) from metrics.jsonl -> curves.png;
+    a metric logged at fewer than ``CURVE_MIN_POINTS`` steps (a 4-step CoT-RL phase) goes
+    to curves.md as a table of its values instead. Returns curves.png (None if nothing
+    was plotted)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -270,12 +277,24 @@ def plot_curves(run_root: Path) -> Path | None:
     rows = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
     panels = [("pretrain", "loss"), ("pretrain", "mse"), ("cotrl", "clip_score"),
               ("summarizer", "loss"), ("text", "loss"), ("cotrl", "loss")]  # fmt: skip
-    panels = [(p, k) for p, k in panels if any(r["phase"] == p and k in r for r in rows)]
+    series = {(p, k): [(r["step"], r[k]) for r in rows if r["phase"] == p and k in r]
+              for p, k in panels}  # fmt: skip
+    short = [(pk, pts) for pk, pts in series.items() if 0 < len(pts) < CURVE_MIN_POINTS]
+    md = run_root / "curves.md"
+    if short:
+        lines = ["# Metrics logged at too few steps for a curve", ""]
+        for (p, k), pts in short:
+            lines += [f"## {p}: {k}", "", *report.markdown_table(["step", k], [
+                (step, f"{v:.4g}") for step, v in pts]), ""]  # fmt: skip
+        md.write_text("\n".join(lines))
+    elif md.exists():
+        md.unlink()
+    panels = [pk for pk in panels if len(series[pk]) >= CURVE_MIN_POINTS]
     if not panels:
         return None
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 2.8), squeeze=False)
     for ax, (p, k) in zip(axes[0], panels, strict=True):
-        pts = [(r["step"], r[k]) for r in rows if r["phase"] == p and k in r]
+        pts = series[(p, k)]
         ax.plot(*zip(*pts, strict=True), marker="o" if len(pts) < 20 else None, ms=3)
         ax.set_title(f"{p}: {k}", fontsize=9)
         ax.set_xlabel("step", fontsize=8)

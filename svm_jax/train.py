@@ -31,7 +31,8 @@ A run directory holds:
                       and compile figures (compile:compile_s, compile:lower_s,
                       compile:programs, compile:cache_hits; ``svm_jax.compile_stats``)
   eval.md, eval.csv   the evaluation table (seen split: policy, expert, random)
-  curves.png          learning curves; episodes.gif: evaluation episodes from the camera
+  curves.png          learning curves (curves.md: metrics logged at fewer than 5 steps)
+  episodes.gif        evaluation episodes from the camera
 """
 
 from __future__ import annotations

@@ -478,3 +478,20 @@ def test_load_config_names_what_is_missing_and_applies_overrides(tmp_path):
     assert cfg.cotrl.rollout_steps == 48 and cfg.name == "tiny"
     with pytest.raises(config_lib.ConfigError, match="cotrl.nope"):
         load_config(tmp_path, ["cotrl.nope=1"])
+
+
+def test_curves_plot_long_series_and_tabulate_short_ones(tmp_path):
+    """plot_curves: a metric with 5 or more logged steps is a curve in curves.png, one
+    with fewer (a 4-step CoT-RL phase) a table in curves.md."""
+    from svm_jax import evaluate
+
+    rows = [{"phase": "pretrain", "step": s, "loss": 1.0 / s} for s in range(1, 7)]
+    rows += [{"phase": "cotrl", "step": s, "clip_score": 0.1 * s} for s in range(1, 5)]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    assert evaluate.plot_curves(tmp_path) == tmp_path / "curves.png"
+    md = (tmp_path / "curves.md").read_text()
+    assert "## cotrl: clip_score" in md and "| 4 | 0.4 |" in md and "pretrain" not in md
+    rows = [r for r in rows if r["phase"] == "cotrl"]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
+    (tmp_path / "curves.png").unlink()
+    assert evaluate.plot_curves(tmp_path) is None and not (tmp_path / "curves.png").exists()
