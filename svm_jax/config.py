@@ -452,7 +452,8 @@ class TrainConfig:
     log_every: int = 10
     """Metric rows are written every this many steps."""
     gif_episodes: int = 2
-    """Evaluation episodes rendered into the run's GIF (0 = none)."""
+    """Evaluation episodes rendered into the run's episodes.gif (0 = none): each from the
+    viewing camera at ``evaluate.GIF_SIZE`` pixels, the policy beside the expert."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -42,6 +42,7 @@ from svm_jax.xla_flags import set_mjx_cpu_flags
 set_mjx_cpu_flags()  # before jax is imported
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from svm_jax import compile_stats, report  # noqa: E402
@@ -88,8 +89,9 @@ class Evaluator:
 
     def condition(self, split: str, gif: int = 0, **overrides: Any) -> dict[str, dict]:
         """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides
-        (``tabletop.BANK_FIELDS`` and ``NOISE_FIELDS``). ``gif`` > 0 keeps the policy's
-        camera frames of its first ``gif`` episodes under "frames"."""
+        (``tabletop.BANK_FIELDS`` and ``NOISE_FIELDS``). ``gif`` > 0 keeps the joint
+        positions of the first ``gif`` episodes of the policy and of the expert (the same
+        layouts) under "qpos" [gif, T, nq], which ``write_episodes_gif`` renders."""
         from svm_jax import agent
         from svm_jax.data import demos
         from svm_jax.env import expert as expert_lib
@@ -114,22 +116,24 @@ class Evaluator:
         def compiling():
             bar.set_postfix_str(f"compiling the {split} rollout (once per split; minutes on a CPU)")
 
-        def roll(graphdef, learner0, beta, random=False, keep_obs=False):
+        def roll(graphdef, learner0, beta, random=False, view=False):
             act = agent.mixed_actor(env, graphdef)
             c0 = rollout.mixture_carry(beta, learner0, ex0, random)
             res = demos.generate(env, self.episodes, min(b, self.episodes), seed, steps,
                                  progress=False, actor=(act, c0), variant=variant,
-                                 keep_obs=keep_obs, on_compile=compiling,
+                                 keep_obs=False, keep_qpos=view, on_compile=compiling,
                                  on_progress=lambda n: (bar.set_postfix_str(""), bar.update(n)))  # fmt: skip
-            if keep_obs:
-                res["frames"] = res["rgb"][:gif]
-            return {k: v for k, v in res.items() if k in SCALARS or k == "frames"}
+            if view:
+                res["qpos"] = res["qpos"][:gif]
+            return {k: v for k, v in res.items() if k in SCALARS or k == "qpos"}
 
         carries = [(g, agent.policy_actor(g, p, table)[1]) for g, p in self.policies]
-        runs = [roll(g, c, 0.0, keep_obs=gif > 0 and i == 0) for i, (g, c) in enumerate(carries)]
-        out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0]}}
+        runs = [roll(g, c, 0.0, view=gif > 0 and i == 0) for i, (g, c) in enumerate(carries)]
+        out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0] if k != "qpos"}}
+        if gif > 0:
+            out["policy"]["qpos"] = runs[0]["qpos"]
         g, c = carries[0]  # the references' learner carry: shapes only, never run
-        out["expert"] = roll(g, c, 1.0)
+        out["expert"] = roll(g, c, 1.0, view=gif > 0)
         out["random"] = roll(g, c, 0.0, random=True)
         bar.close()
         return out
@@ -153,7 +157,8 @@ def quick_table(run_root: Path, cfg: Config, text: Any, episodes: int) -> list[d
     ev = Evaluator(cfg, text, [load_policy(run_root, cfg)], episodes)
     res = ev.condition("seen", gif=cfg.train.gif_episodes)
     if cfg.train.gif_episodes:
-        write_gif(run_root / "episodes.gif", res["policy"]["frames"])
+        env = ev.env("seen")
+        write_episodes_gif(run_root / "episodes.gif", env, env.bank, res["policy"], res["expert"])
     return [_row(n, res[n]) for n in ("policy", "expert", "random")]
 
 
@@ -307,15 +312,62 @@ def plot_curves(run_root: Path) -> Path | None:
     return out
 
 
-def write_gif(path: Path, frames: np.ndarray, size: int = 128) -> Path:
-    """Camera frames [E, T, H, W, 3] (uint8) of E episodes, side by side, as a GIF."""
-    from PIL import Image
+GIF_SIZE = 192
+"""Pixels a side of an episode panel in episodes.gif (the viewing camera, not the policy's)."""
 
-    strip = np.concatenate(list(frames), axis=2)  # [T, H, E*W, 3]
-    scale = max(size // strip.shape[1], 1)
-    imgs = [Image.fromarray(f).resize((f.shape[1] * scale, f.shape[0] * scale), Image.NEAREST)
-            for f in strip[::2]]  # fmt: skip
-    imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=80, loop=0)
+
+def caption(text: str, size: int, lines: int = 3) -> list[str]:
+    """``text`` wrapped to ``lines`` lines of a ``size``-pixel-wide panel (PIL's default
+    font, about 6 pixels a character); the last line ends in "..." where it was cut."""
+    import textwrap
+
+    out = textwrap.wrap(text, max(size // 6, 8)) or [""]
+    if len(out) > lines:
+        out = out[: lines - 1] + [
+            textwrap.shorten(" ".join(out[lines - 1 :]), max(size // 6, 8), placeholder="...")
+        ]
+    return out
+
+
+def write_episodes_gif(path: Path, env: Any, bank: Any, policy: dict, expert: dict,
+                       size: int = GIF_SIZE, every: int = 4) -> Path:  # fmt: skip
+    """episodes.gif: each of the first episodes (the rows of ``policy["qpos"]`` [E, T, nq])
+    rendered at size x size from the viewing camera (``TabletopEnv.view``), the policy's
+    panel beside the expert's on the same layout, every ``every``-th step; above the
+    panels the instruction, on each its actor, outcome and final spatial error. A panel
+    stops moving once its episode is done (its qpos is then the last step's)."""
+    from PIL import Image, ImageDraw
+
+    render = jax.jit(jax.vmap(lambda q, c: env.view(q, c, size), in_axes=(0, None)))
+    e, t = policy["qpos"].shape[:2]
+    head, foot = 40, 14
+    rows = []
+    for i in range(e):
+        idx = int(policy["bank_index"][i])
+        colours = jnp.asarray(bank.rgb[idx], jnp.float32)
+        panels = []
+        for name, res in (("policy", policy), ("expert", expert)):
+            frames = np.asarray(render(jnp.asarray(res["qpos"][i, ::every]), colours))
+            ok, err = bool(res["success"][i]), float(res["spatial_error_cm"][i])
+            label = f"{name}: {'success' if ok else 'failed'}, {err:.1f} cm"
+            panels.append((np.round(frames * 255).astype(np.uint8), label, ok))
+        rows.append((bank.instructions[idx], panels))
+    n = len(rows[0][1][0][0])
+    width, height = 2 * size, head + size + foot
+    images = []
+    for k in range(n):
+        img = Image.new("RGB", (width, e * height), (255, 255, 255))
+        draw = ImageDraw.Draw(img)
+        for r, (instruction, panels) in enumerate(rows):
+            y = r * height
+            for j, line in enumerate(caption(instruction, width, 3)):
+                draw.text((4, y + 2 + 12 * j), line, fill=(0, 0, 0))
+            for c, (frames, label, ok) in enumerate(panels):
+                img.paste(Image.fromarray(frames[k]), (c * size, y + head))
+                draw.text((c * size + 4, y + head + size + 1), label,
+                          fill=(0, 110, 0) if ok else (170, 0, 0))  # fmt: skip
+        images.append(img)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=150, loop=0)
     return path
 
 

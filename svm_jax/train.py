@@ -32,7 +32,8 @@ A run directory holds:
                       compile:programs, compile:cache_hits; ``svm_jax.compile_stats``)
   eval.md, eval.csv   the evaluation table (seen split: policy, expert, random)
   curves.png          learning curves (curves.md: metrics logged at fewer than 5 steps)
-  episodes.gif        evaluation episodes from the camera
+  episodes.gif        the first evaluation episodes from a viewing camera, the policy
+                      beside the expert, with instruction and outcome
 """
 
 from __future__ import annotations

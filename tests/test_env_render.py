@@ -58,10 +58,12 @@ def world(env):
     return m, d
 
 
-def _pixel_rays(m: mujoco.MjModel, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pixel_rays(
+    m: mujoco.MjModel, d: mujoco.MjData, name: str = "scene"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera position, unit ray directions [H*W, 3] (row-major, rows going down) and the
     optical axis, from the camera's frame and fovy in the C data (pinhole, square pixels)."""
-    cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "scene")
+    cid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name)
     rot = d.cam_xmat[cid].reshape(3, 3)  # columns: right, up, backward
     half = np.tan(np.deg2rad(m.cam_fovy[cid]) / 2)
     rays = []
@@ -230,3 +232,46 @@ def test_depth_noise_has_stated_std(c_rays, obs):
     assert rel.std() == pytest.approx(DEPTH_NOISE, abs=0.015)
     assert abs(rel.mean()) < 0.02
     assert np.mean(np.abs(rel) > 2 * DEPTH_NOISE) == pytest.approx(0.0455, abs=0.03)
+
+
+def test_view_renders_recorded_qpos_as_the_c_engine_sees_it(env, world):
+    """TabletopEnv.view (episode GIFs): the world rebuilt from joint positions alone, seen
+    from the viewing camera. Against C ``mj_ray`` along that camera's rays in the C data of
+    the same qpos: every missed pixel is the background, every object pixel its episode
+    colour under the renderer's shading (0.45-1)."""
+    m, d = world
+    rgb_obj = np.random.default_rng(1).uniform(0.2, 1.0, size=(len(env.catalogue), 3))
+    view = jax.jit(lambda q: env.view(q, jnp.asarray(rgb_obj, jnp.float32), SIZE))
+    img = np.asarray(view(jnp.asarray(d.qpos, jnp.float32))).reshape(-1, 3)
+    pos, dirs, _ = _pixel_rays(m, d, "view")
+    flags = np.array([g in env.render_groups for g in range(6)], np.uint8)
+    dist, gid, out = np.zeros(len(dirs)), np.zeros(len(dirs), int), np.zeros(1, np.int32)
+    for i, v in enumerate(dirs):
+        dist[i] = mujoco.mj_ray(m, d, pos, v, flags, 1, -1, out)
+        gid[i] = out[0]
+    miss, slot = dist < 0, _slot_of_geom(m, gid)
+    assert miss.any() and (slot >= 0).sum() > 10  # table, arm and objects are in view
+    np.testing.assert_allclose(img[miss], np.broadcast_to(render.BACKGROUND, img[miss].shape),
+                               atol=1e-6)  # fmt: skip
+    ratio = img[slot >= 0] / rgb_obj[slot[slot >= 0]]
+    assert ratio.min() >= 0.45 - 1e-4 and ratio.max() <= 1.0 + 1e-4
+
+
+def test_episodes_gif_puts_policy_beside_expert_with_captions(env, world, tmp_path):
+    """evaluate.write_episodes_gif: one row per episode (instruction above, the policy's
+    and the expert's panels side by side, each labelled), one frame per ``every`` steps."""
+    from PIL import Image
+
+    from svm_jax import evaluate
+
+    m, d = world
+    q = np.tile(d.qpos.astype(np.float32), (1, 8, 1))
+    q[:, 4:, 0] += 0.6  # the arm turns about its first joint: the second frame differs
+    res = lambda ok: {"qpos": q, "bank_index": np.array([3]), "success": np.array([ok]),
+                      "spatial_error_cm": np.array([2.5])}  # fmt: skip
+    path = evaluate.write_episodes_gif(tmp_path / "e.gif", env, env.bank, res(0.0), res(1.0),
+                                       size=SIZE, every=4)  # fmt: skip
+    with Image.open(path) as gif:
+        assert gif.size == (2 * SIZE, 40 + SIZE + 14) and gif.n_frames == 2
+    lines = evaluate.caption("put the red cube ten centimetres to the left of the plate", 60, 2)
+    assert len(lines) == 2 and lines[-1].endswith("...")

@@ -102,6 +102,7 @@ def generate(
     variant: tabletop.Variant | None = None,
     record_executed: bool = True,
     keep_obs: bool = True,
+    keep_qpos: bool = False,
     on_progress: Callable[[int], None] | None = None,
     on_compile: Callable[[], None] | None = None,
 ) -> dict[str, np.ndarray]:
@@ -115,7 +116,9 @@ def generate(
     (``rollout.mixture_carry(noise=)``). An actor that labels (``rollout.mixture``) adds
     its ``executed`` actions and ``followed`` flags, unless ``record_executed`` is false.
     ``keep_obs`` false leaves a recording rollout's observations on the device (the
-    program is the one that records them; nothing is copied to the host).
+    program is the one that records them; nothing is copied to the host). ``keep_qpos``
+    adds a recording rollout's joint positions per step (``qpos`` [n, T, nq]: what
+    ``TabletopEnv.view`` renders), never saved with the demonstrations.
     ``on_progress(n)`` is called with the episodes of each finished chunk (a progress
     bar's update), ``on_compile()`` before a chunk that compiles the rollout (its first
     call in this process: minutes on a CPU).
@@ -146,6 +149,8 @@ def generate(
             "token_mask": ep.token_mask, "bank_index": ep.index, **extra,
             **{m: final.metrics[m] for m in ("success", "spatial_error_cm", "subtasks", "n_subtasks")},
         }  # fmt: skip
+        if record_obs and keep_qpos:
+            out["qpos"] = traj.qpos
         if record_obs and keep_obs:
             obs = traj.obs
             out |= {f: getattr(obs, f) for f in OBS_FIELDS}

@@ -19,12 +19,14 @@ ActFn = Callable[[State, Any, jax.Array], tuple[jax.Array, Any]]
 class Trajectory(NamedTuple):
     """Per step, leading axes [B, T]: the observation the action was chosen from,
     the action (a ``Labelled`` of [B, T, ...] arrays when the actor labels), the reward,
-    and whether the episode was still running (valid)."""
+    whether the episode was still running (valid), and with the observations the joint
+    positions they were taken at (qpos [B, T, nq]: ``TabletopEnv.view`` renders them)."""
 
     obs: Any
     action: jax.Array
     reward: jax.Array
     valid: jax.Array
+    qpos: Any = None
 
 
 class Labelled(NamedTuple):
@@ -85,15 +87,16 @@ def make_rollout(
                 noise = sigma * jax.random.normal(jax.random.fold_in(k, 1), executed.shape)
                 executed = jnp.clip(executed + noise, -1.0, 1.0)
             nxt = env.step(state, executed)
-            out = (state.obs if record_obs else None, action, nxt.reward, alive)
+            qpos = state.pipeline_state.qpos if record_obs else None
+            out = (state.obs if record_obs else None, action, nxt.reward, alive, qpos)
             nxt, alive_next = freeze_metrics(state, nxt, alive)
             return (nxt, carry, alive_next), out
 
         keys = jax.random.split(k_act, steps)
-        (state, _, _), (obs, action, reward, valid) = jax.lax.scan(
+        (state, _, _), (obs, action, reward, valid, qpos) = jax.lax.scan(
             body, (state, carry0, jnp.ones(())), keys
         )
-        return state, Trajectory(obs, action, reward, valid)
+        return state, Trajectory(obs, action, reward, valid, qpos)
 
     def run(keys: jax.Array, carry0: Any, variant: Any = None) -> tuple[State, Trajectory]:
         variant = env.variant if variant is None else variant

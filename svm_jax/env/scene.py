@@ -39,6 +39,10 @@ RENDER_GROUPS = (0, 1, 2)
 """Geom groups the camera sees (3: robot collision capsules also shown; 4: hidden plane)."""
 CAMERA_POS = (1.15, 0.0, 0.62)
 CAMERA_TARGET = (0.45, 0.0, 0.0)
+VIEW_POS = (1.05, -0.85, 0.8)
+"""The viewing camera ("view": episode GIFs, never an observation), front-left and above,
+so the arm and the objects are seen from the side the policy's camera does not show."""
+VIEW_TARGET = (0.45, 0.0, 0.05)
 GRIP_SITE = "grip"
 """Site between the finger pads' centres: the point the controller moves."""
 HOME_QPOS = np.array([0.0, -0.1193, 0.0, -2.3272, 0.0, 0.6555, 0.0])
@@ -325,15 +329,14 @@ def build_spec(cfg: EnvConfig, split: str) -> mujoco.MjSpec:
         pos=[0.35, 0, TABLE_Z - 0.02], contype=0, conaffinity=0, rgba=[0.55, 0.42, 0.3, 1],
         group=1,
     )  # fmt: skip
-    fwd = np.subtract(CAMERA_TARGET, CAMERA_POS)
-    fwd /= np.linalg.norm(fwd)
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    wb.add_camera(
-        name="scene", pos=CAMERA_POS, fovy=cfg.camera_fovy,
-        xyaxes=np.concatenate([right, up]),
-    )  # fmt: skip
+    for name, pos, target, fovy in (("scene", CAMERA_POS, CAMERA_TARGET, cfg.camera_fovy),
+                                    ("view", VIEW_POS, VIEW_TARGET, 50.0)):  # fmt: skip
+        fwd = np.subtract(target, pos)
+        fwd /= np.linalg.norm(fwd)
+        right = np.cross(fwd, [0, 0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        wb.add_camera(name=name, pos=pos, fovy=fovy, xyaxes=np.concatenate([right, up]))
     for slot, obj in enumerate(catalogue(split)):
         _add_object(spec, slot, obj, park_position(slot))
     return spec

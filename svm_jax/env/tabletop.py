@@ -237,6 +237,19 @@ class TabletopEnv(Env):
         """The env's own bank and noise (``reset`` uses it; ``reset_in`` takes another)."""
         self._index_model()
         self.camera = render.make_camera(self.mj_model, "scene", cfg.image_size)
+        self._views: dict[int, render.Camera] = {}
+
+    def view(self, qpos: jax.Array, obj_rgb: jax.Array, size: int = 192) -> jax.Array:
+        """The world at joint positions qpos [nq] (a recorded step: ``Trajectory.qpos``)
+        from the viewing camera ("view", ``scene.VIEW_POS``), size x size RGB in [0, 1], with
+        the episode's object colours obj_rgb [K, 3]: for people watching episodes, never an
+        observation. The ray caster of the observations, so it needs no OpenGL."""
+        if size not in self._views:
+            self._views[size] = render.make_camera(self.mj_model, "view", size)
+        d = mjx.kinematics(self.mx, mjx.make_data(self.mx).replace(qpos=qpos))
+        rgb, _ = render.rgbd(self.mx, d, self._views[size], self.render_groups, self.geom_rgb,
+                             self.geom_slot, obj_rgb)  # fmt: skip
+        return rgb
 
     # ----- static indices -------------------------------------------------------------
     def _index_model(self) -> None:
