@@ -89,9 +89,10 @@ class Evaluator:
 
     def condition(self, split: str, gif: int = 0, **overrides: Any) -> dict[str, dict]:
         """{"policy" | "expert" | "random": per-episode arrays} for one split + env overrides
-        (``tabletop.BANK_FIELDS`` and ``NOISE_FIELDS``). ``gif`` > 0 keeps the joint
-        positions of the first ``gif`` episodes of the policy and of the expert (the same
-        layouts) under "qpos" [gif, T, nq], which ``write_episodes_gif`` renders."""
+        (``tabletop.BANK_FIELDS`` and ``NOISE_FIELDS``). ``gif`` > 0 keeps, for the first
+        ``gif`` episodes of the policy and of the expert (the same layouts), what
+        ``write_episodes_gif`` renders: "qpos" [gif, T, nq] and "valid" [gif, T], the objects' "colours"
+        [gif, K, 3] and the "instruction" texts [gif]."""
         from svm_jax import agent
         from svm_jax.data import demos
         from svm_jax.env import expert as expert_lib
@@ -123,15 +124,18 @@ class Evaluator:
                                  progress=False, actor=(act, c0), variant=variant,
                                  keep_obs=False, keep_qpos=view, on_compile=compiling,
                                  on_progress=lambda n: (bar.set_postfix_str(""), bar.update(n)))  # fmt: skip
+            kept = {k: res[k] for k in SCALARS}
             if view:
-                res["qpos"] = res["qpos"][:gif]
-            return {k: v for k, v in res.items() if k in SCALARS or k == "qpos"}
+                idx = res["bank_index"][:gif]
+                kept |= {"qpos": res["qpos"][:gif], "valid": res["valid"][:gif],
+                         "colours": bank.rgb[idx],
+                         "instruction": np.array([bank.instructions[i] for i in idx])}  # fmt: skip
+            return kept
 
         carries = [(g, agent.policy_actor(g, p, table)[1]) for g, p in self.policies]
         runs = [roll(g, c, 0.0, view=gif > 0 and i == 0) for i, (g, c) in enumerate(carries)]
-        out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in runs[0] if k != "qpos"}}
-        if gif > 0:
-            out["policy"]["qpos"] = runs[0]["qpos"]
+        out = {"policy": {k: np.concatenate([r[k] for r in runs]) for k in SCALARS}}
+        out["policy"] |= {k: v for k, v in runs[0].items() if k not in SCALARS}
         g, c = carries[0]  # the references' learner carry: shapes only, never run
         out["expert"] = roll(g, c, 1.0, view=gif > 0)
         out["random"] = roll(g, c, 0.0, random=True)
@@ -157,8 +161,7 @@ def quick_table(run_root: Path, cfg: Config, text: Any, episodes: int) -> list[d
     ev = Evaluator(cfg, text, [load_policy(run_root, cfg)], episodes)
     res = ev.condition("seen", gif=cfg.train.gif_episodes)
     if cfg.train.gif_episodes:
-        env = ev.env("seen")
-        write_episodes_gif(run_root / "episodes.gif", env, env.bank, res["policy"], res["expert"])
+        write_episodes_gif(run_root / "episodes.gif", ev.env("seen"), res["policy"], res["expert"])
     return [_row(n, res[n]) for n in ("policy", "expert", "random")]
 
 
@@ -329,13 +332,14 @@ def caption(text: str, size: int, lines: int = 3) -> list[str]:
     return out
 
 
-def write_episodes_gif(path: Path, env: Any, bank: Any, policy: dict, expert: dict,
+def write_episodes_gif(path: Path, env: Any, policy: dict, expert: dict,
                        size: int = GIF_SIZE, every: int = 4) -> Path:  # fmt: skip
-    """episodes.gif: each of the first episodes (the rows of ``policy["qpos"]`` [E, T, nq])
+    """episodes.gif: each of the first episodes (``Evaluator.condition(gif=E)``'s "qpos"
+    [E, T, nq], "colours" and "instruction" of the policy and the expert)
     rendered at size x size from the viewing camera (``TabletopEnv.view``), the policy's
     panel beside the expert's on the same layout, every ``every``-th step; above the
     panels the instruction, on each its actor, outcome and final spatial error. A panel
-    stops moving once its episode is done (its qpos is then the last step's)."""
+    holds its last valid step once its episode is done (the rollout steps on after)."""
     from PIL import Image, ImageDraw
 
     render = jax.jit(jax.vmap(lambda q, c: env.view(q, c, size), in_axes=(0, None)))
@@ -343,15 +347,16 @@ def write_episodes_gif(path: Path, env: Any, bank: Any, policy: dict, expert: di
     head, foot = 40, 14
     rows = []
     for i in range(e):
-        idx = int(policy["bank_index"][i])
-        colours = jnp.asarray(bank.rgb[idx], jnp.float32)
+        colours = jnp.asarray(policy["colours"][i], jnp.float32)
         panels = []
         for name, res in (("policy", policy), ("expert", expert)):
-            frames = np.asarray(render(jnp.asarray(res["qpos"][i, ::every]), colours))
+            last = max(int(res["valid"][i].sum()) - 1, 0)
+            q = res["qpos"][i, np.minimum(np.arange(t), last)]  # held once done
+            frames = np.asarray(render(jnp.asarray(q[::every]), colours))
             ok, err = bool(res["success"][i]), float(res["spatial_error_cm"][i])
             label = f"{name}: {'success' if ok else 'failed'}, {err:.1f} cm"
             panels.append((np.round(frames * 255).astype(np.uint8), label, ok))
-        rows.append((bank.instructions[idx], panels))
+        rows.append((str(policy["instruction"][i]), panels))
     n = len(rows[0][1][0][0])
     width, height = 2 * size, head + size + foot
     images = []

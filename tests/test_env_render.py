@@ -259,7 +259,8 @@ def test_view_renders_recorded_qpos_as_the_c_engine_sees_it(env, world):
 
 def test_episodes_gif_puts_policy_beside_expert_with_captions(env, world, tmp_path):
     """evaluate.write_episodes_gif: one row per episode (instruction above, the policy's
-    and the expert's panels side by side, each labelled), one frame per ``every`` steps."""
+    and the expert's panels side by side, each labelled), one frame per ``every`` steps,
+    a done episode held at its last valid step."""
     from PIL import Image
 
     from svm_jax import evaluate
@@ -267,11 +268,17 @@ def test_episodes_gif_puts_policy_beside_expert_with_captions(env, world, tmp_pa
     m, d = world
     q = np.tile(d.qpos.astype(np.float32), (1, 8, 1))
     q[:, 4:, 0] += 0.6  # the arm turns about its first joint: the second frame differs
-    res = lambda ok: {"qpos": q, "bank_index": np.array([3]), "success": np.array([ok]),
-                      "spatial_error_cm": np.array([2.5])}  # fmt: skip
-    path = evaluate.write_episodes_gif(tmp_path / "e.gif", env, env.bank, res(0.0), res(1.0),
+    res = lambda ok, n: {"qpos": q, "valid": (np.arange(8) < n)[None].astype(np.float32),
+                         "success": np.array([ok]), "spatial_error_cm": np.array([2.5]),
+                         "colours": env.bank.rgb[[3]], "instruction": np.array(["push it"])}  # fmt: skip
+    path = evaluate.write_episodes_gif(tmp_path / "e.gif", env, res(0.0, 8), res(1.0, 8),
                                        size=SIZE, every=4)  # fmt: skip
     with Image.open(path) as gif:
         assert gif.size == (2 * SIZE, 40 + SIZE + 14) and gif.n_frames == 2
+    # both episodes done after 3 steps: every frame holds step 2, before the arm turned
+    path = evaluate.write_episodes_gif(tmp_path / "d.gif", env, res(0.0, 3), res(1.0, 3),
+                                       size=SIZE, every=4)  # fmt: skip
+    with Image.open(path) as gif:
+        assert gif.n_frames == 1
     lines = evaluate.caption("put the red cube ten centimetres to the left of the plate", 60, 2)
     assert len(lines) == 2 and lines[-1].endswith("...")
